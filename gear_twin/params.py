@@ -1,0 +1,348 @@
+"""
+Parameters of a spur-gear stage: frozen dataclasses in SI units, validated on construction.
+
+Every quantity is SI (m, kg, s, N, Pa, rad) inside the code. The YAML edge accepts SI values and a
+few names with an explicit unit suffix (``pressure_angle_deg``) which are converted on load.
+Each validation error names the field, the value and the allowed range.
+"""
+
+from dataclasses import asdict, dataclass, field, fields, replace
+import hashlib
+import json
+import math
+from pathlib import Path
+from typing import Optional, Tuple
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A parameter outside its allowed range, or a config file that cannot be read."""
+
+
+def _check(name, value, low=None, high=None, low_open=False, high_open=False):
+    """Raise ConfigError unless low <= value <= high (open ends where asked)."""
+    try:
+        ok = math.isfinite(float(value))
+    except (TypeError, ValueError):
+        raise ConfigError(f'{name} = {value!r}: must be a number') from None
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value < high if high_open else value <= high
+    if not ok:
+        lo = '-inf' if low is None else f'{low:g}'
+        hi = 'inf' if high is None else f'{high:g}'
+        br = ('(' if low_open else '[') + f'{lo}, {hi}' + (')' if high_open else ']')
+        raise ConfigError(f'{name} = {value!r}: allowed range {br}')
+
+
+@dataclass(frozen=True)
+class Material:
+    """Linear-elastic, isotropic gear steel with its ISO 6336-5 strength values."""
+
+    name: str = 'C4320'
+    youngs_modulus: float = 210e9        # Young's modulus E (Pa)
+    poisson_ratio: float = 0.3           # Poisson's ratio nu (-)
+    density: float = 7850.0              # density rho (kg/m^3)
+    sigma_h_lim: float = 1500e6          # contact endurance limit sigma_Hlim (Pa)
+    sigma_f_lim: float = 500e6           # nominal tooth-root endurance limit sigma_Flim (Pa)
+    fatigue_exponent_f: float = 0.0      # S-N slope for root stress (0: derived from ISO 6336-3)
+
+    def __post_init__(self):
+        _check('material.youngs_modulus', self.youngs_modulus, 1e9, 1e12)
+        _check('material.poisson_ratio', self.poisson_ratio, 0.0, 0.5, high_open=True)
+        _check('material.density', self.density, 100.0, 30000.0)
+        _check('material.sigma_h_lim', self.sigma_h_lim, 1e6, 1e10, low_open=True)
+        _check('material.sigma_f_lim', self.sigma_f_lim, 1e6, 1e10, low_open=True)
+        _check('material.fatigue_exponent_f', self.fatigue_exponent_f, 0.0, 100.0)
+
+    @property
+    def shear_modulus(self):
+        """Shear modulus G (Pa)."""
+        return self.youngs_modulus / (2.0 * (1.0 + self.poisson_ratio))
+
+
+@dataclass(frozen=True)
+class Web:
+    """Optional recessed web between hub and rim (both sides symmetric)."""
+
+    hub_radius: float       # outer radius of the hub, full face width (m)
+    rim_radius: float       # inner radius of the rim, full face width (m)
+    thickness: float        # axial thickness of the web (m)
+
+    def __post_init__(self):
+        _check('web.hub_radius', self.hub_radius, 0.0, None, low_open=True)
+        _check('web.rim_radius', self.rim_radius, self.hub_radius, None, low_open=True)
+        _check('web.thickness', self.thickness, 0.0, None, low_open=True)
+
+
+@dataclass(frozen=True)
+class Gear:
+    """One external spur gear cut by the standard basic rack (ISO 53 profile A by default)."""
+
+    teeth: int
+    module: float                          # module m (m)
+    face_width: float                      # face width b (m)
+    bore_radius: float                     # bore radius (m)
+    pressure_angle: float = math.radians(20.0)   # rack pressure angle alpha (rad)
+    profile_shift: float = 0.0             # profile shift coefficient x (-)
+    addendum_coefficient: float = 1.0      # h_aP* (-)
+    dedendum_coefficient: float = 1.25     # h_fP* (-)
+    root_fillet_coefficient: float = 0.38  # rack tip radius rho_fP / m (-)
+    extra_inertia: float = 0.0             # shaft/hub/coupling inertia on the blank (kg m^2)
+    web: Optional[Web] = None
+
+    def __post_init__(self):
+        if not isinstance(self.teeth, int) or isinstance(self.teeth, bool):
+            raise ConfigError(f'gear.teeth = {self.teeth!r}: must be an integer')
+        _check('gear.teeth', self.teeth, 6, 1000)
+        _check('gear.module', self.module, 1e-4, 0.1)
+        _check('gear.face_width', self.face_width, 0.0, 2.0, low_open=True)
+        _check('gear.pressure_angle', self.pressure_angle,
+               math.radians(10.0), math.radians(35.0))
+        _check('gear.profile_shift', self.profile_shift, -1.0, 1.5)
+        _check('gear.addendum_coefficient', self.addendum_coefficient, 0.5, 1.5)
+        _check('gear.dedendum_coefficient', self.dedendum_coefficient,
+               self.addendum_coefficient, 2.0, low_open=True)
+        _check('gear.root_fillet_coefficient', self.root_fillet_coefficient, 0.0, 0.5)
+        _check('gear.extra_inertia', self.extra_inertia, 0.0, None)
+        _check('gear.bore_radius', self.bore_radius, 0.0, None, low_open=True)
+        # Geometry checks that need derived radii.
+        r = 0.5 * self.teeth * self.module
+        r_root = r - self.module * (self.dedendum_coefficient - self.profile_shift)
+        if self.bore_radius >= r_root - 1.5 * self.module:
+            raise ConfigError(
+                f'gear.bore_radius = {self.bore_radius!r}: must leave a rim of at least 1.5 m'
+                f' under the root circle, allowed range (0, {r_root - 1.5 * self.module:g}] m')
+        z_min = (2.0 * (self.addendum_coefficient - self.root_fillet_coefficient
+                        * (1.0 - math.sin(self.pressure_angle)) - self.profile_shift)
+                 / math.sin(self.pressure_angle) ** 2)
+        if self.teeth < z_min - 1e-9:
+            x_min = (self.addendum_coefficient - self.root_fillet_coefficient
+                     * (1.0 - math.sin(self.pressure_angle))
+                     - 0.5 * self.teeth * math.sin(self.pressure_angle) ** 2)
+            raise ConfigError(
+                f'gear.teeth = {self.teeth}: undercut by the basic rack at profile shift'
+                f' {self.profile_shift:g} (fewer than {z_min:.2f} teeth);'
+                f' allowed: profile_shift >= {x_min:.3f}')
+        if self.web is not None:
+            if self.web.hub_radius <= self.bore_radius:
+                raise ConfigError(f'web.hub_radius = {self.web.hub_radius!r}: allowed range'
+                                  f' ({self.bore_radius:g}, rim_radius) m')
+            if self.web.rim_radius >= r_root - self.module:
+                raise ConfigError(f'web.rim_radius = {self.web.rim_radius!r}: allowed range'
+                                  f' (hub_radius, {r_root - self.module:g}] m')
+            if self.web.thickness > self.face_width:
+                raise ConfigError(f'web.thickness = {self.web.thickness!r}: allowed range'
+                                  f' (0, {self.face_width:g}] m')
+
+
+@dataclass(frozen=True)
+class Damping:
+    """
+    Mesh and body damping.
+
+    The mesh damping coefficient (the paper's k, N s/m) is either given directly or follows from a
+    damping ratio zeta of the mesh mode: k = 2 zeta sqrt(c0 m_e).
+    """
+
+    mesh_damping_ratio: float = 0.05           # zeta of the mesh mode (-)
+    mesh_damping_coefficient: Optional[float] = None   # k (N s/m); overrides the ratio
+    modal_damping_ratio: float = 0.02           # zeta of each FE body mode (-)
+
+    def __post_init__(self):
+        _check('damping.mesh_damping_ratio', self.mesh_damping_ratio, 0.0, 2.0)
+        if self.mesh_damping_coefficient is not None:
+            _check('damping.mesh_damping_coefficient', self.mesh_damping_coefficient, 0.0, 1e9)
+        _check('damping.modal_damping_ratio', self.modal_damping_ratio, 0.0, 1.0)
+
+
+STIFFNESS_MODELS = ('constant', 'square_wave', 'tabulated')
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """Which effects the dynamic model includes, and how it is integrated."""
+
+    internal_rate: float = 50000.0        # integration rate (Hz)
+    stiffness_model: str = 'square_wave'  # constant (paper eq. 18) | square_wave | tabulated
+    backlash: float = 0.0                 # total backlash along the line of action (m); 0: none
+    transmission_error: Tuple[float, ...] = ()   # STE amplitude per mesh harmonic 1, 2, ... (m)
+    n_modes: int = 20                      # FE body modes kept in the twin (-)
+
+    def __post_init__(self):
+        _check('model.internal_rate', self.internal_rate, 1000.0, 1e6)
+        if self.stiffness_model not in STIFFNESS_MODELS:
+            raise ConfigError(f'model.stiffness_model = {self.stiffness_model!r}: allowed'
+                              f' {", ".join(STIFFNESS_MODELS)}')
+        _check('model.backlash', self.backlash, 0.0, 1e-3)
+        for i, a in enumerate(self.transmission_error):
+            _check(f'model.transmission_error[{i}]', a, -1e-3, 1e-3)
+        if not isinstance(self.n_modes, int) or isinstance(self.n_modes, bool):
+            raise ConfigError(f'model.n_modes = {self.n_modes!r}: must be an integer')
+        _check('model.n_modes', self.n_modes, 0, 200)
+
+
+@dataclass(frozen=True)
+class Rating:
+    """Nominal operating point and the limits that input validation uses."""
+
+    power: float = 7500.0               # nominal power P (W)
+    speed: float = 800.0 * math.pi / 30.0   # nominal pinion speed n (rad/s)
+    application_factor: float = 1.0     # K_A (-)
+    max_torque_factor: float = 5.0      # reject torque beyond this multiple of nominal (-)
+    max_speed_factor: float = 3.0       # reject speed beyond this multiple of nominal (-)
+    required_life_cycles: float = 1e10  # design life in load cycles for the S-N curve (-)
+
+    def __post_init__(self):
+        _check('rating.power', self.power, 0.0, 1e8, low_open=True)
+        _check('rating.speed', self.speed, 0.0, 1e5, low_open=True)
+        _check('rating.application_factor', self.application_factor, 1.0, 5.0)
+        _check('rating.max_torque_factor', self.max_torque_factor, 1.0, 100.0)
+        _check('rating.max_speed_factor', self.max_speed_factor, 1.0, 100.0)
+        _check('rating.required_life_cycles', self.required_life_cycles, 1e3, 1e13)
+
+    @property
+    def torque(self):
+        """Nominal pinion torque T1 = P / omega (N m)."""
+        return self.power / self.speed
+
+
+@dataclass(frozen=True)
+class GearSet:
+    """A complete gear stage: the pair, its material, damping, model options and rating."""
+
+    pinion: Gear
+    wheel: Gear
+    material: Material = field(default_factory=Material)
+    damping: Damping = field(default_factory=Damping)
+    model: ModelOptions = field(default_factory=ModelOptions)
+    rating: Rating = field(default_factory=Rating)
+    centre_distance: Optional[float] = None   # working centre distance a (m); None: from x1 + x2
+    name: str = 'gear_set'
+
+    def __post_init__(self):
+        p, w = self.pinion, self.wheel
+        if not math.isclose(p.module, w.module, rel_tol=1e-12):
+            raise ConfigError(f'wheel.module = {w.module!r}: must equal pinion.module'
+                              f' = {p.module!r} for a spur pair')
+        if not math.isclose(p.pressure_angle, w.pressure_angle, rel_tol=1e-12):
+            raise ConfigError(f'wheel.pressure_angle = {w.pressure_angle!r}: must equal'
+                              f' pinion.pressure_angle = {p.pressure_angle!r}')
+        if self.centre_distance is not None:
+            a0 = 0.5 * p.module * (p.teeth + w.teeth)
+            _check('centre_distance', self.centre_distance, 0.9 * a0, 1.1 * a0)
+        # Contact ratio below 1 means the pair cannot transmit motion continuously.
+        from gear_twin.geometry import pair_geometry
+        g = pair_geometry(self)
+        if g.contact_ratio < 1.0:
+            raise ConfigError(f'contact ratio = {g.contact_ratio:.4f} (from the teeth, shifts and'
+                              ' centre distance): allowed range [1, inf)')
+        for name, gear, gg in (('pinion', p, g.pinion), ('wheel', w, g.wheel)):
+            thickness, rt = gg.tip_thickness, gg.tip_radius
+            if thickness < 0.2 * gear.module:
+                raise ConfigError(f'{name}.profile_shift = {gear.profile_shift!r}: pointed tooth'
+                                  f' (tip thickness {thickness * 1e3:.3f} mm at tip radius'
+                                  f' {rt * 1e3:.3f} mm < 0.2 m)')
+
+    def with_model(self, **changes):
+        """Return a copy with some model options changed."""
+        return replace(self, model=replace(self.model, **changes))
+
+
+# ---------------------------------------------------------------------------------------------
+# YAML edge
+
+def _build(cls, data, where):
+    """Construct dataclass cls from a dict, rejecting unknown keys with their location."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f'{where}: expected a mapping, got {type(data).__name__}')
+    data = dict(data)
+    names = {f.name for f in fields(cls)}
+    for key in list(data):
+        if key.endswith('_deg') and key[:-4] in names:
+            data[key[:-4]] = math.radians(float(data.pop(key)))
+        elif key.endswith('_rpm') and key[:-4] in names:
+            data[key[:-4]] = float(data.pop(key)) * math.pi / 30.0
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f'{where}: unknown key(s) {", ".join(unknown)};'
+                          f' allowed: {", ".join(sorted(names))}')
+    for f in fields(cls):
+        # YAML 1.1 reads 2.1e9 (no exponent sign) as a string: accept it for float fields.
+        if isinstance(data.get(f.name), str) and 'float' in str(f.type):
+            try:
+                data[f.name] = float(data[f.name])
+            except ValueError:
+                raise ConfigError(f'{where}.{f.name} = {data[f.name]!r}: must be a number') \
+                    from None
+    return cls(**data)
+
+
+def gearset_from_dict(data):
+    """Build a GearSet from the plain mapping of a gear-set YAML file."""
+    if not isinstance(data, dict):
+        raise ConfigError('gear set: expected a mapping at the top level')
+    data = dict(data)
+    known = {'name', 'pinion', 'wheel', 'material', 'damping', 'model', 'rating',
+             'centre_distance'}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f'gear set: unknown key(s) {", ".join(unknown)};'
+                          f' allowed: {", ".join(sorted(known))}')
+    gears = {}
+    for key in ('pinion', 'wheel'):
+        if key not in data:
+            raise ConfigError(f'gear set: missing {key}')
+        gd = dict(data[key] or {})
+        web = gd.pop('web', None)
+        if web is not None:
+            gd['web'] = _build(Web, web, f'{key}.web')
+        gears[key] = _build(Gear, gd, key)
+    model = dict(data.get('model') or {})
+    if 'transmission_error' in model:
+        model['transmission_error'] = tuple(float(a) for a in model['transmission_error'] or ())
+    return GearSet(
+        pinion=gears['pinion'], wheel=gears['wheel'],
+        material=_build(Material, data.get('material'), 'material'),
+        damping=_build(Damping, data.get('damping'), 'damping'),
+        model=_build(ModelOptions, model, 'model'),
+        rating=_build(Rating, data.get('rating'), 'rating'),
+        centre_distance=data.get('centre_distance'),
+        name=str(data.get('name', 'gear_set')))
+
+
+def load_gearset(path):
+    """Read and validate a gear-set YAML file (yaml.safe_load); errors name the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f'{path}: cannot read gear-set config ({exc.strerror})') from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f'{path}: not valid YAML ({exc})') from None
+    try:
+        return gearset_from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f'{path}: {exc}') from None
+    except TypeError as exc:
+        raise ConfigError(f'{path}: {exc}') from None
+
+
+def gearset_to_dict(gearset):
+    """Return a plain JSON-able mapping of a GearSet in SI units (undone by gearset_from_dict)."""
+    d = asdict(gearset)
+    d['model']['transmission_error'] = list(d['model']['transmission_error'])
+    return d
+
+
+def config_hash(gearset):
+    """Stable SHA-256 (hex, 16 chars) of everything that defines the gear set."""
+    text = json.dumps(gearset_to_dict(gearset), sort_keys=True, separators=(',', ':'),
+                      default=float)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -1,0 +1,11 @@
+"""ament flake8 check (99 columns, single quotes, docstrings), as ament_python packages run it."""
+
+from ament_flake8.main import main_with_errors
+import pytest
+
+
+@pytest.mark.flake8
+@pytest.mark.linter
+def test_flake8():
+    rc, errors = main_with_errors(argv=['gear_twin', 'test', 'bench', 'setup.py'])
+    assert rc == 0, 'Found %d code style errors / warnings:\n' % len(errors) + '\n'.join(errors)

@@ -1,0 +1,95 @@
+"""Gear-set parameters: the YAML edge, unit conversion and validation messages."""
+
+import math
+
+from gear_twin.params import (config_hash, ConfigError, Gear, gearset_from_dict, gearset_to_dict,
+                              load_gearset)
+from gear_twin.resources import default_gearset_path
+import pytest
+import yaml
+
+
+def paper_dict():
+    return yaml.safe_load(default_gearset_path().read_text())
+
+
+def test_paper_config_loads_in_si():
+    gs = load_gearset(default_gearset_path())
+    assert gs.pinion.teeth == 38 and gs.wheel.teeth == 65
+    assert gs.pinion.module == pytest.approx(0.003)
+    assert gs.pinion.pressure_angle == pytest.approx(math.radians(20.0), rel=1e-15)
+    assert gs.rating.speed == pytest.approx(800.0 * math.pi / 30.0, rel=1e-15)
+    # Paper operating point: T1 = P / omega = 7500 / 83.776 = 89.525 N m.
+    assert gs.rating.torque == pytest.approx(89.5247, rel=1e-5)
+    assert gs.material.youngs_modulus == pytest.approx(210e9)
+
+
+def test_round_trip_and_hash_stability():
+    gs = load_gearset(default_gearset_path())
+    again = gearset_from_dict(gearset_to_dict(gs))
+    assert again == gs
+    assert config_hash(again) == config_hash(gs)
+    changed = gs.with_model(backlash=1e-5)
+    assert config_hash(changed) != config_hash(gs)
+
+
+@pytest.mark.parametrize('section, key, value, words', [
+    ('pinion', 'teeth', 3, ['gear.teeth = 3', 'allowed range']),
+    ('pinion', 'module', -0.003, ['gear.module = -0.003', 'allowed range']),
+    ('wheel', 'face_width', 0.0, ['gear.face_width = 0.0', 'allowed range (0']),
+    ('pinion', 'bore_radius', 0.06, ['gear.bore_radius = 0.06', 'allowed range']),
+    ('material', 'poisson_ratio', 0.7, ['material.poisson_ratio = 0.7']),
+    ('model', 'stiffness_model', 'wobbly', ['model.stiffness_model', 'square_wave']),
+    ('damping', 'mesh_damping_ratio', -0.1, ['damping.mesh_damping_ratio = -0.1']),
+])
+def test_bad_values_name_field_value_and_range(section, key, value, words):
+    data = paper_dict()
+    data[section][key] = value
+    with pytest.raises(ConfigError) as err:
+        gearset_from_dict(data)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_undercut_rejected_with_the_shift_that_cures_it():
+    data = paper_dict()
+    data['pinion']['teeth'] = 12
+    data['pinion']['bore_radius'] = 0.005
+    with pytest.raises(ConfigError, match='undercut') as err:
+        gearset_from_dict(data)
+    # z_min = 2 (1 - 0.38 (1 - sin 20)) / sin^2 20 = 12.82; x_min = 0.74997 - 6 sin^2 20 = 0.0481
+    assert 'profile_shift >= 0.048' in str(err.value)
+    cured = Gear(teeth=12, module=0.003, face_width=0.02, bore_radius=0.005, profile_shift=0.05)
+    assert cured.teeth == 12
+    # The same pinion against the 65-tooth wheel is still refused: the wheel tip interferes.
+    data['pinion']['profile_shift'] = 0.05
+    with pytest.raises(ConfigError, match='interference'):
+        gearset_from_dict(data)
+
+
+def test_contact_ratio_below_one_rejected():
+    data = paper_dict()
+    for key in ('pinion', 'wheel'):
+        data[key]['addendum_coefficient'] = 0.5
+        data[key]['dedendum_coefficient'] = 0.8
+    with pytest.raises(ConfigError, match='contact ratio'):
+        gearset_from_dict(data)
+
+
+def test_unknown_key_and_bad_yaml_name_the_file(tmp_path):
+    data = paper_dict()
+    data['pinion']['teeth_count'] = 38
+    path = tmp_path / 'bad.yaml'
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match='bad.yaml.*unknown key.*teeth_count'):
+        load_gearset(path)
+    path.write_text('pinion: [1, 2\n')
+    with pytest.raises(ConfigError, match='bad.yaml: not valid YAML'):
+        load_gearset(path)
+    with pytest.raises(ConfigError, match='cannot read'):
+        load_gearset(tmp_path / 'missing.yaml')
+
+
+def test_gear_rejects_non_integer_teeth():
+    with pytest.raises(ConfigError, match='integer'):
+        Gear(teeth=38.5, module=0.003, face_width=0.02, bore_radius=0.015)
