@@ -49,5 +49,5 @@ rating:
   speed_rpm: 800.0              # pinion speed
   application_factor: 1.0
   max_torque_factor: 5.0
-  max_speed_factor: 3.0
+  max_speed_factor: 10.0        # speed sweeps up to 8000 rpm pass the mesh resonance
   required_life_cycles: 1.0e10

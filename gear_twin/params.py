@@ -115,11 +115,13 @@ class Gear:
             raise ConfigError(
                 f'gear.bore_radius = {self.bore_radius!r}: must leave a rim of at least 1.5 m'
                 f' under the root circle, allowed range (0, {r_root - 1.5 * self.module:g}] m')
-        z_min = (2.0 * (self.addendum_coefficient - self.root_fillet_coefficient
+        # The generating rack's addendum is the gear's dedendum h_fP; its straight flank ends
+        # rho_fP (1 - sin alpha) below the rack tip.
+        z_min = (2.0 * (self.dedendum_coefficient - self.root_fillet_coefficient
                         * (1.0 - math.sin(self.pressure_angle)) - self.profile_shift)
                  / math.sin(self.pressure_angle) ** 2)
         if self.teeth < z_min - 1e-9:
-            x_min = (self.addendum_coefficient - self.root_fillet_coefficient
+            x_min = (self.dedendum_coefficient - self.root_fillet_coefficient
                      * (1.0 - math.sin(self.pressure_angle))
                      - 0.5 * self.teeth * math.sin(self.pressure_angle) ** 2)
             raise ConfigError(

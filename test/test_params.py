@@ -57,14 +57,21 @@ def test_undercut_rejected_with_the_shift_that_cures_it():
     data['pinion']['bore_radius'] = 0.005
     with pytest.raises(ConfigError, match='undercut') as err:
         gearset_from_dict(data)
-    # z_min = 2 (1 - 0.38 (1 - sin 20)) / sin^2 20 = 12.82; x_min = 0.74997 - 6 sin^2 20 = 0.0481
-    assert 'profile_shift >= 0.048' in str(err.value)
-    cured = Gear(teeth=12, module=0.003, face_width=0.02, bore_radius=0.005, profile_shift=0.05)
+    # z_min = 2 (1.25 - 0.38 (1 - sin 20)) / sin^2 20 = 17.09 (the textbook 17);
+    # x_min = 0.99997 - 6 sin^2 20 = 0.2981
+    assert 'profile_shift >= 0.298' in str(err.value)
+    cured = Gear(teeth=12, module=0.003, face_width=0.02, bore_radius=0.005, profile_shift=0.3)
     assert cured.teeth == 12
-    # The same pinion against the 65-tooth wheel is still refused: the wheel tip interferes.
-    data['pinion']['profile_shift'] = 0.05
-    with pytest.raises(ConfigError, match='interference'):
-        gearset_from_dict(data)
+    # With that shift the pair is accepted and the centre distance grows by the shift rule:
+    # inv(a_w) = inv(20) + 2 tan(20) 0.3 / 77 -> a_w = 21.1526 deg (brentq);
+    # a = a0 cos 20 / cos a_w.
+    data['pinion']['profile_shift'] = 0.3
+    gs = gearset_from_dict(data)
+    from gear_twin.geometry import pair_geometry
+    g = pair_geometry(gs)
+    assert math.degrees(g.working_pressure_angle) == pytest.approx(21.152614, abs=1e-6)
+    assert g.centre_distance == pytest.approx(
+        0.1155 * math.cos(math.radians(20)) / math.cos(g.working_pressure_angle), rel=1e-12)
 
 
 def test_contact_ratio_below_one_rejected():

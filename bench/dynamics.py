@@ -1,0 +1,164 @@
+"""
+Benchmark: gear_twin's dynamics kernel against scipy solve_ivp (DOP853) on the same 1 s case.
+
+Case: the paper's gear pair (config/paper_gearset.yaml), square-wave time-varying mesh
+stiffness, 50 um backlash, 20 synthetic modal oscillators (1.6-9 kHz, zeta 0.02, smooth
+participation over the mesh phase), nominal torque with a 5 % ripple at 30 Hz, and a speed
+run-up 5000 -> 7000 rpm that passes the mesh resonance (mesh frequency 3.2 -> 4.4 kHz,
+f_n ~ 4.0 kHz), so the teeth separate and re-engage (backlash events). Output at 50 kHz.
+
+The reference integrates the same model equations (same holds of the inputs) with solve_ivp,
+method DOP853, rtol 1e-10, stiffness breakpoints as segment ends and contact changes as
+terminal events (and gap extrema checked, so grazing separations are not stepped over).
+rel_err_peak = max over deflection, dynamic force and every modal coordinate of
+max|gear_twin - reference| / max|reference|; the bench also measures the reference's own error
+(rtol 1e-10 against rtol 1e-12, mesh only) because near resonance the impacts amplify it.
+Real-time factor: simulated seconds per CPU second of the kernel (process time, one core).
+"""
+
+import math
+from pathlib import Path
+import time
+
+from gear_twin.dynamics import (advance, build_model, DynamicsState, ModalSet,
+                                solve_reference)
+from gear_twin.params import load_gearset
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def synthetic_modes(n=20, phases=64, seed=7):
+    """Return a ModalSet of n modes 1.6-9 kHz with smooth participation over the mesh phase."""
+    rng = np.random.default_rng(seed)
+    ph = np.arange(phases) / phases
+    freqs = np.concatenate([[1631.48, 1650.80, 1755.15, 1849.75],
+                            np.linspace(2300.0, 9000.0, max(n - 4, 0))])[:n]
+    amp = rng.uniform(0.05, 0.4, n)
+    shift = rng.uniform(0.0, 2.0 * np.pi, n)
+    part = amp[:, None] * (1.0 + 0.4 * np.cos(2.0 * np.pi * ph[None, :] + shift[:, None])
+                           + 0.1 * np.sin(4.0 * np.pi * ph[None, :]))
+    return ModalSet(freqs, np.full(n, 0.02), ph, part)
+
+
+def inputs(gearset, duration, rate):
+    """Return torque (N m) and speed (rad/s) samples on the internal grid."""
+    n = int(round(duration * rate))
+    t = np.arange(1, n + 1) / rate
+    torque = gearset.rating.torque * (1.0 + 0.05 * np.sin(2.0 * np.pi * 30.0 * t))
+    rpm = 5000.0 + 2000.0 * t / duration
+    return torque, rpm * math.pi / 30.0
+
+
+def cpu_time(fn, repeat=3):
+    """Return the best process time (s) of fn() over repeats and its last result."""
+    best, result = math.inf, None
+    for _ in range(repeat):
+        t0 = time.process_time()
+        result = fn()
+        best = min(best, time.process_time() - t0)
+    return best, result
+
+
+def run_twin(model, torque, speed, block=None):
+    """Run the kernel from the static equilibrium; block: samples per advance call."""
+    state = DynamicsState(model)
+    state.reset(torque=torque[0], speed=speed[0])
+    if block is None:
+        return advance(model, state, torque, speed)
+    parts = [advance(model, state, torque[i:i + block], speed[i:i + block])
+             for i in range(0, torque.size, block)]
+    return parts
+
+
+def main():
+    gearset = load_gearset(ROOT / 'config' / 'paper_gearset.yaml').with_model(
+        backlash=50e-6, stiffness_model='square_wave')
+    modes = synthetic_modes()
+    model = build_model(gearset, modal=modes)
+    rate = model.internal_rate
+    duration = 1.0
+    torque, speed = inputs(gearset, duration, rate)
+    print(f'gear pair: m_e = {model.equivalent_mass:.4f} kg, c0 = {model.mean_stiffness:.4e} N/m,'
+          f' f_n = {model.natural_frequency_hz:.1f} Hz, zeta = {model.damping_ratio:.3f},'
+          f' backlash = {model.backlash * 1e6:.0f} um, {model.n_modes} modes')
+    run_twin(model, torque[:10], speed[:10])        # compile (cached on disk afterwards)
+
+    t_twin, block = cpu_time(lambda: run_twin(model, torque, speed))
+    rtf = duration / t_twin
+    sep = float(np.mean(block.contact == 0))
+    back = float(np.mean(block.contact == -1))
+    n_events = int(np.count_nonzero(np.diff(block.contact)))
+    print(f'gear_twin: {t_twin * 1e3:.1f} ms CPU for {duration:g} s at {rate / 1e3:g} kHz'
+          f' (RTF {rtf:.1f}); separated {sep * 100:.1f} % of samples, back flank'
+          f' {back * 100:.2f} %, {n_events} contact changes; K_max ='
+          f' {block.dynamic_factor.max():.3f}')
+
+    # What bounds the real-time factor: the same case without modes, and at the paper's
+    # operating point (800 rpm, nominal torque: no contact loss).
+    bare = build_model(gearset)
+    t_bare, _ = cpu_time(lambda: run_twin(bare, torque, speed))
+    paper_t = np.full(torque.size, gearset.rating.torque)
+    paper_w = np.full(torque.size, gearset.rating.speed)
+    t_paper, _ = cpu_time(lambda: run_twin(model, paper_t, paper_w))
+    t_paper_bare, _ = cpu_time(lambda: run_twin(bare, paper_t, paper_w))
+    print(f'  mesh only (no modes): RTF {duration / t_bare:.1f};'
+          f' modal part {(t_twin - t_bare) / torque.size * 1e9:.0f} ns/step for'
+          f' {model.n_modes} modes')
+    print(f'  paper operating point 800 rpm: RTF {duration / t_paper:.1f} with 20 modes,'
+          f' {duration / t_paper_bare:.1f} mesh only')
+    small = run_twin(model, torque[:20000], speed[:20000], block=500)
+    big = run_twin(model, torque[:20000], speed[:20000])
+    diff = max(np.max(np.abs(np.concatenate([p.force_dynamic for p in small])
+                             - big.force_dynamic)),
+               np.max(np.abs(np.concatenate([p.modal_q for p in small]) - big.modal_q)))
+    print(f'  blocks of 500 vs one block (0.4 s): max abs difference {diff:.3g}')
+
+    state = DynamicsState(model)
+    state.reset(torque=torque[0], speed=speed[0])
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    ref = solve_reference(model, state, torque, speed, method='DOP853', rtol=1e-10)
+    t_ref = time.process_time() - c0
+    wall_ref = time.perf_counter() - t0
+    print(f'solve_ivp DOP853 rtol 1e-10: {t_ref:.1f} s CPU ({wall_ref:.1f} s wall),'
+          f' {ref["n_rhs"]} RHS evaluations')
+    errs = {}
+    for key in ('deflection', 'force_dynamic'):
+        a, b = getattr(block, key), ref[key]
+        errs[key] = float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+    qa, qb = block.modal_q, ref['modal_q']
+    per_mode = np.max(np.abs(qa - qb), axis=0) / np.max(np.abs(qb), axis=0)
+    errs['modal_q (worst mode)'] = float(per_mode.max())
+    mismatch = int(np.count_nonzero(block.contact != ref['contact']))
+    for key, val in errs.items():
+        print(f'  rel. peak error {key}: {val:.2e}')
+    print(f'  contact state mismatches: {mismatch} of {block.contact.size} samples')
+    if mismatch:
+        i = int(np.flatnonzero(block.contact != ref['contact'])[0])
+        w = slice(max(i - 3, 0), i + 4)
+        print(f'  first mismatch at t = {block.t[i]:.6f} s: gear_twin contact'
+              f' {block.contact[w].tolist()} reference {ref["contact"][w].tolist()}; deflection'
+              f' {np.round(block.deflection[w] * 1e9, 3).tolist()} nm')
+        err_before = np.max(np.abs(block.force_dynamic[:i] - ref['force_dynamic'][:i])) / \
+            np.max(np.abs(ref['force_dynamic']))
+        print(f'  rel. peak force error before it: {err_before:.2e}')
+    rel_err = max(errs.values())
+    # How accurate is the rtol 1e-10 reference itself on this impacting trajectory? The mesh
+    # equation does not depend on the (one-way driven) modes, so compare mesh-only solutions
+    # at rtol 1e-10 and 1e-12.
+    bare_state = DynamicsState(bare)
+    bare_state.reset(torque=torque[0], speed=speed[0])
+    fine = solve_reference(bare, bare_state, torque, speed, method='DOP853', rtol=1e-12)
+    scale = np.max(np.abs(fine['force_dynamic']))
+    own = np.max(np.abs(ref['force_dynamic'] - fine['force_dynamic'])) / scale
+    ours = np.max(np.abs(block.force_dynamic - fine['force_dynamic'])) / scale
+    print(f'  reference accuracy: rtol 1e-10 vs rtol 1e-12 force {own:.2e};'
+          f' gear_twin vs rtol 1e-12 force {ours:.2e}')
+    speedup = t_ref / t_twin
+    print(f'dynamics: speedup_vs_solve_ivp={speedup:.0f} rel_err_peak={rel_err:.2e}'
+          f' rtf_50khz_20modes={rtf:.1f}')
+
+
+if __name__ == '__main__':
+    main()

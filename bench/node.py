@@ -1,0 +1,487 @@
+"""
+Benchmark of TwinNode: latency, CPU share and how many twins one process keeps real time.
+
+1. In-process latency: a publisher thread sends torque + speed at 1 kHz (stamps on whole ms),
+   the twin (TwinExecutor; --executor single: rclpy's SingleThreadedExecutor) and a subscriber
+   to ``mesh_force`` (on the executor's fast path too) run in the same
+   process; latency is the receive time of the window ending at stamp s minus the publish
+   time of the speed message stamped s (the input that makes the window computable).
+2. Cross-process latency and CPU: the twin runs as ``python -m gear_twin.node`` in a second
+   process; the CPU share of one core is that process's user + system time over wall time
+   (psutil) during steady 1 kHz input, 50 kHz internal rate, 20 body modes.
+3. Twins in real time: N twins in one process (this one), fed at 1 kHz each by a feeder process;
+   N passes when every twin skipped nothing, lags by < 50 ms at the end and published >= 95 %
+   of the expected windows. N doubles until it fails, then bisects.
+
+Without ``--basis`` a synthetic 20-mode basis (correct shapes, plausible magnitudes, timing
+only) is written to a temporary file. Last line:
+``node: p50_ms=<a> p99_ms=<b> cross_process_p99_ms=<c> cpu_pct_1khz=<d> twins_realtime=<n>``.
+"""
+
+import argparse
+import json
+import os
+from pathlib import Path
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+MS = 1_000_000
+EXECUTOR = ['twin']    # executor of the twins: 'twin' (gear_twin.node.TwinExecutor) or 'single'
+
+
+def twin_executor(ctx):
+    """Return the executor the twins run under (--executor)."""
+    from rclpy.executors import SingleThreadedExecutor
+    from gear_twin.node import TwinExecutor
+    if EXECUTOR[0] == 'single':
+        return SingleThreadedExecutor(context=ctx)
+    return TwinExecutor(context=ctx)
+
+
+def synthetic_basis(gs, n_modes=20, n_s=21, n_p=200, n_v=64):
+    """Return a ModalBasis of the right shapes and magnitudes for timing (not for physics)."""
+    from gear_twin.basis import fe_hash, FORMAT_VERSION, ModalBasis
+    from gear_twin.geometry import pair_geometry
+    from gear_twin.mesh_stiffness import iso_mesh_stiffness
+    g = pair_geometry(gs)
+    rng = np.random.default_rng(7)
+    s = np.linspace(0.0, g.path_of_contact, n_s)
+    k = np.full(n_p, iso_mesh_stiffness(gs).mesh)
+    f = np.linspace(1600.0, 12000.0, n_modes)
+    part = 1e-2 * np.sin(np.pi * (1 + np.arange(n_modes))[:, None, None] * s[None, :, None]
+                         / s[-1] + rng.uniform(0, 3, (n_modes, 1, 2)))
+    return ModalBasis(
+        frequencies=f, modal_damping=np.full(n_modes, 0.02),
+        mode_gear=(np.arange(n_modes) % 2).astype(np.int8), s_grid=s, participation=part,
+        compliance=np.full((n_s, 2), 1.0 / k[0]), cross_compliance=np.zeros((n_s, 2)),
+        phase_grid=np.arange(n_p) / n_p, mesh_stiffness=k, load_share=np.full((n_p, 2), 0.5),
+        root_stress_unit=np.full((n_s, 2), 1e5), root_point=np.zeros((2, 3)),
+        root_direction=np.tile([1.0, 0.0, 0.0], (2, 1)),
+        root_stress_modes=rng.normal(0.0, 1e9, (n_modes, 2)),
+        surface_vertices=rng.normal(0.0, 0.01, (n_v, 3)),
+        surface_triangles=np.array([[0, 1, 2], [1, 2, 3]], dtype=np.int32),
+        surface_vertex_gear=np.zeros(n_v, np.int8),
+        surface_mode_shapes=np.zeros((n_modes, n_v, 3), np.float32),
+        surface_vm_unit=np.zeros((n_s, 2, n_v), np.float32), format_version=FORMAT_VERSION,
+        config_hash=fe_hash(gs, 'synthetic', 1, n_modes, n_s), gearset_hash='',
+        software='{}', mesh_stats=json.dumps({'preset': 'synthetic', 'order': 1}))
+
+
+class Encoder:
+    """Pre-serialised WrenchStamped / TwistStamped bytes with stamp and z patched in place."""
+
+    def __init__(self):
+        from geometry_msgs.msg import TwistStamped, WrenchStamped
+        from rclpy.serialization import serialize_message
+        w = WrenchStamped()
+        w.header.frame_id = 'input_shaft'
+        self.template = bytearray(serialize_message(w))
+        end = 16 + struct.unpack_from('<I', self.template, 12)[0]
+        self.z_off = 4 + ((end - 4 + 7) & ~7) + 40
+        assert len(serialize_message(TwistStamped(header=w.header))) == len(self.template)
+
+    def encode(self, stamp_ns, z):
+        """Return message bytes for one sample."""
+        b = self.template
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        struct.pack_into('<iI', b, 4, sec, nsec)
+        struct.pack_into('<d', b, self.z_off, z)
+        return bytes(b)
+
+
+def _stamp_of(data):
+    sec, nsec = struct.unpack_from('<iI', data, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+class Probe:
+    """Publisher of torque/speed for one namespace and a raw mesh_force subscriber."""
+
+    def __init__(self, node, ns, record=True):
+        from geometry_msgs.msg import TwistStamped, WrenchStamped
+        from gear_twin.node import _qos
+        qos = _qos('sensor_data', 100)
+        self.pt = node.create_publisher(WrenchStamped, f'{ns}/torque', qos)
+        self.ps = node.create_publisher(TwistStamped, f'{ns}/speed', qos)
+        self.sent = {}
+        self.latency = []
+        self.count = 0
+        self.record = record
+        self.sub = node.create_subscription(WrenchStamped, f'{ns}/mesh_force', self._on_out,
+                                            _qos('reliable', 1000), raw=True)
+
+    def _on_out(self, data):
+        # Take everything queued in one callback (as the twin does), each at its own time.
+        while data is not None:
+            now = time.perf_counter()
+            self.count += 1
+            if self.record:
+                t = self.sent.pop(_stamp_of(data), None)
+                if t is not None:
+                    self.latency.append(now - t)
+            with self.sub.handle:
+                taken = self.sub.handle.take_message(self.sub.msg_type, True)
+            data = None if taken is None else taken[0]
+
+    def send(self, enc, stamp, torque, speed):
+        self.pt.publish(enc.encode(stamp, torque))
+        self.ps.publish(enc.encode(stamp, speed))
+        if self.record:
+            self.sent[stamp] = time.perf_counter()
+
+
+def pace(duration, rate, step):
+    """Call step(k, stamp_ns) at rate Hz for duration s (stamps on whole ms of wall time)."""
+    start_ns = (time.time_ns() // MS + 1) * MS
+    start = time.perf_counter() + (start_ns - time.time_ns()) * 1e-9
+    period = 1.0 / rate
+    n = int(duration * rate)
+    for k in range(n):
+        due = start + k * period
+        delay = due - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        step(k, start_ns + int(round(k * period * 1e9)))
+
+
+def spin_thread(executor):
+    """Spin the executor in a daemon thread; return a stop function."""
+    stop = threading.Event()
+
+    def run():
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.05)
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+
+    def halt():
+        stop.set()
+        th.join(timeout=2.0)
+    return halt
+
+
+def wait_matched(probe, n_twin_pubs=1, timeout=20.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if probe.pt.get_subscription_count() >= 1 and probe.ps.get_subscription_count() >= 1:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def in_process(ctx, basis_file, duration, block=()):
+    """Return latencies (s) with the twin and the probe in this process."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from gear_twin.node import TwinNode
+    from gear_twin.params import load_gearset
+    from gear_twin.resources import default_gearset_path
+    rated = load_gearset(default_gearset_path()).rating
+    twin = TwinNode(context=ctx, namespace='lat', parameter_overrides=[
+        Parameter('basis_file', value=basis_file)] + list(block))
+    probe_node = rclpy.create_node('bench_probe', context=ctx)
+    probe = Probe(probe_node, '/lat')
+    probe_node.input_subscriptions = (probe.sub,)     # TwinExecutor's fast path
+    ex = twin_executor(ctx)
+    ex.add_node(twin)
+    ex.add_node(probe_node)
+    halt = spin_thread(ex)
+    enc = Encoder()
+    try:
+        wait_matched(probe)
+        pace(duration, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
+        st = twin.status()        # rates over the last diagnostics period (1 s)
+        time.sleep(0.2)
+    finally:
+        halt()
+        twin.destroy_node()
+        probe_node.destroy_node()
+    lat = np.array(probe.latency[200:])     # skip the first 0.2 s (JIT caches, discovery)
+    return lat, st
+
+
+def cross_process(ctx, basis_file, duration, env, block=0.0):
+    """Return (latencies (s), cpu fraction of one core) with the twin in a second process."""
+    import psutil
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from gear_twin.params import load_gearset
+    from gear_twin.resources import default_gearset_path
+    rated = load_gearset(default_gearset_path()).rating
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'gear_twin.node', '--ros-args', '-r', '__ns:=/xp', '-p',
+         f'basis_file:={basis_file}', '-p', f'compute_block:={float(block)!r}',
+         '--log-level', 'warn', '--', '--executor', EXECUTOR[0]], env=env, cwd=ROOT)
+    node = rclpy.create_node('bench_xp', context=ctx)
+    probe = Probe(node, '/xp')
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    halt = spin_thread(ex)
+    enc = Encoder()
+    try:
+        if not wait_matched(probe, timeout=30.0):
+            raise RuntimeError('twin process did not subscribe within 30 s')
+        p = psutil.Process(proc.pid)
+        pace(1.0, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
+        c0, w0 = p.cpu_times(), time.monotonic()
+        probe.latency.clear()
+        pace(duration, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
+        c1, w1 = p.cpu_times(), time.monotonic()
+        time.sleep(0.2)
+    finally:
+        halt()
+        node.destroy_node()
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    cpu = (c1.user + c1.system - c0.user - c0.system) / (w1 - w0)
+    return np.array(probe.latency), cpu
+
+
+def empty_subscriber(prefix):
+    """Child process: a node with raw torque/speed subscriptions whose callbacks do nothing."""
+    import rclpy
+    from geometry_msgs.msg import TwistStamped, WrenchStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from gear_twin.node import _qos
+    rclpy.init()
+    node = rclpy.create_node('bench_empty', namespace=prefix)
+    qos = _qos('sensor_data', 100)
+    node.create_subscription(WrenchStamped, 'torque', lambda d: None, qos, raw=True)
+    node.create_subscription(TwistStamped, 'speed', lambda d: None, qos, raw=True)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.25)
+    except Exception:   # noqa: B902 -- SIGTERM shuts the context down mid-spin
+        pass
+
+
+def rclpy_floor(ctx, duration, env):
+    """Return the CPU fraction of one core of a process doing only rclpy's 2 kHz dispatch."""
+    import psutil
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from gear_twin.params import load_gearset
+    from gear_twin.resources import default_gearset_path
+    rated = load_gearset(default_gearset_path()).rating
+    proc = subprocess.Popen([sys.executable, __file__, '--empty-sub', '--prefix', '/floor'],
+                            env=env, cwd=ROOT)
+    node = rclpy.create_node('bench_floor', context=ctx)
+    probe = Probe(node, '/floor', record=False)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    halt = spin_thread(ex)
+    enc = Encoder()
+    try:
+        if not wait_matched(probe, timeout=30.0):
+            raise RuntimeError('empty subscriber did not subscribe within 30 s')
+        p = psutil.Process(proc.pid)
+        pace(1.0, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
+        c0, w0 = p.cpu_times(), time.monotonic()
+        pace(duration, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
+        c1, w1 = p.cpu_times(), time.monotonic()
+    finally:
+        halt()
+        node.destroy_node()
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return (c1.user + c1.system - c0.user - c0.system) / (w1 - w0)
+
+
+def twin_block_us(gs, basis_file, n_blocks=2000):
+    """Return (Twin.advance, dynamics.advance alone) microseconds per 50-sample block."""
+    from gear_twin.basis import load_basis
+    from gear_twin.dynamics import advance
+    from gear_twin.twin import Twin
+    twin = Twin(gs, load_basis(basis_file))
+    twin.reset(torque=gs.rating.torque)
+    steps = int(round(gs.model.internal_rate / 1000.0))
+    tq = np.full(steps, gs.rating.torque)
+    sp = np.full(steps, gs.rating.speed)
+    for _ in range(200):
+        twin.advance(tq, sp)
+    t0 = time.perf_counter()
+    for _ in range(n_blocks):
+        twin.advance(tq, sp)
+    t1 = time.perf_counter()
+    for _ in range(n_blocks):
+        advance(twin.model, twin.state, tq, sp)
+    t2 = time.perf_counter()
+    return (t1 - t0) / n_blocks * 1e6, (t2 - t1) / n_blocks * 1e6
+
+
+def feeder(n, prefix, duration, start_ns):
+    """Feeder process: publish 1 kHz torque + speed to n twins (namespaces prefix0..)."""
+    import rclpy
+    from gear_twin.params import load_gearset
+    from gear_twin.resources import default_gearset_path
+    rated = load_gearset(default_gearset_path()).rating
+    rclpy.init()
+    node = rclpy.create_node('bench_feeder')
+    probes = [Probe(node, f'/{prefix}{i}', record=False) for i in range(n)]
+    enc = Encoder()
+    end = time.monotonic() + 20.0
+    while time.monotonic() < end and not all(
+            p.pt.get_subscription_count() and p.ps.get_subscription_count() for p in probes):
+        time.sleep(0.05)
+
+    def step(k, stamp):
+        for p in probes:
+            p.send(enc, stamp, rated.torque, rated.speed)
+    pace(duration, 1000.0, step)
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
+    """Return True when n twins in this process keep real time at 1 kHz input each."""
+    from rclpy.parameter import Parameter
+    from gear_twin.node import TwinNode
+    prefix = f'rt{trial}_'
+    twins = [TwinNode(context=ctx, namespace=f'{prefix}{i}', parameter_overrides=[
+        Parameter('basis_file', value=basis_file), Parameter('diagnostics_period', value=60.0),
+        Parameter('compute_block', value=float(block))]) for i in range(n)]
+    ex = twin_executor(ctx)
+    for t in twins:
+        ex.add_node(t)
+    halt = spin_thread(ex)
+    proc = subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
+                             '--duration', str(duration)], env=env, cwd=ROOT)
+    try:
+        proc.wait(timeout=duration + 60)
+        time.sleep(0.3)
+        stats = [t.status() for t in twins]
+    finally:
+        halt()
+        for t in twins:
+            t.destroy_node()
+    expected = duration * 1000.0 - 1
+    ok = [s['skipped_s'] == 0.0 and s['lag_s'] < 0.05
+          and s['windows_published'] >= 0.95 * expected for s in stats]
+    worst = max(s['lag_s'] for s in stats)
+    least = min(s['windows_published'] for s in stats)
+    print(f'  {n:3d} twins: {"real time" if all(ok) else "NOT real time"}'
+          f' (worst lag {worst * 1e3:.1f} ms, fewest windows {least}/{expected:.0f},'
+          f' skipped {sum(s["skipped_s"] for s in stats):.2f} s)', flush=True)
+    return all(ok)
+
+
+def search(ctx, basis_file, opts, env, block, label):
+    """Return the largest number of twins that keeps real time (doubling, then bisection)."""
+    print(f'twins in one process at 1 kHz input each ({label}):', flush=True)
+    good, bad, n, trial = 0, None, 1, 0
+    while n <= opts.max_twins:
+        trial += 1
+        if twins_trial(ctx, n, basis_file, min(opts.duration, 4.0), env,
+                       f'{int(block * 1e3)}_{trial}', block):
+            good = n
+            n = n * 2 if bad is None else (good + bad) // 2
+        else:
+            bad = n
+            n = (good + bad) // 2
+        if bad is not None and (n <= good or bad - good <= 1):
+            break
+    return good
+
+
+def main():
+    """Run the benchmark and print the summary line."""
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
+    ap.add_argument('--basis', default='', help='modal basis .npz (default: synthetic 20 modes)')
+    ap.add_argument('--duration', type=float, default=5.0, help='seconds per measurement')
+    ap.add_argument('--max-twins', type=int, default=64)
+    ap.add_argument('--block', type=float, default=0.02,
+                    help='also measure with this compute_block (s; 0: skip)')
+    ap.add_argument('--feed', type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument('--prefix', default='', help=argparse.SUPPRESS)
+    ap.add_argument('--empty-sub', action='store_true', help=argparse.SUPPRESS)
+    ap.add_argument('--executor', choices=('twin', 'single'), default='twin',
+                    help='executor of the twins: twin (TwinExecutor, default) or single'
+                    ' (rclpy SingleThreadedExecutor)')
+    opts = ap.parse_args()
+    EXECUTOR[0] = opts.executor
+    if opts.empty_sub:
+        empty_subscriber(opts.prefix)
+        return
+    if opts.feed:
+        feeder(opts.feed, opts.prefix, opts.duration, 0)
+        return
+    import rclpy
+    from rclpy.context import Context
+    from gear_twin.basis import save_basis
+    from gear_twin.params import load_gearset
+    from gear_twin.resources import default_gearset_path
+    gs = load_gearset(default_gearset_path())
+    tmp = tempfile.TemporaryDirectory()
+    basis_file = opts.basis
+    if not basis_file:
+        basis_file = os.path.join(tmp.name, 'synthetic20.npz')
+        save_basis(basis_file, synthetic_basis(gs, gs.model.n_modes))
+    domain = 200 + os.getpid() % 30
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    print(f'gear set {gs.name}: internal rate {gs.model.internal_rate:g} Hz, {gs.model.n_modes}'
+          f' modes, basis {opts.basis or "synthetic (timing only)"}; 1 kHz input,'
+          f' 1 kHz output (defaults of config/twin_node.yaml); executor {opts.executor}',
+          flush=True)
+    try:
+        us, dyn_us = twin_block_us(gs, basis_file)
+        print(f'Twin.advance per 1 ms block ({int(gs.model.internal_rate / 1000)} samples,'
+              f' {gs.model.n_modes} modes, rated load): {us:.1f} us, of which dynamics.advance'
+              f' {dyn_us:.1f} us; load average {os.getloadavg()[0]:.2f}', flush=True)
+        lat, st = in_process(ctx, basis_file, opts.duration)
+        print(f'in-process: {lat.size} windows, latency p50 {np.percentile(lat, 50) * 1e3:.3f}'
+              f' ms, p99 {np.percentile(lat, 99) * 1e3:.3f} ms, max {lat.max() * 1e3:.3f} ms;'
+              f' twin skipped {st["skipped_s"]:.3f} s, lag {st["lag_s"] * 1e3:.1f} ms',
+              flush=True)
+        print(f'  in the input callbacks: {st["compute_s_per_s"] * 100:.1f} % of a core, of'
+              f' which Twin.advance {st["core_s_per_s"] * 100:.1f} % (the node layer: the rest'
+              ' plus the executor)', flush=True)
+        xlat, cpu = cross_process(ctx, basis_file, opts.duration, env)
+        print(f'cross-process: {xlat.size} windows, latency p50'
+              f' {np.percentile(xlat, 50) * 1e3:.3f} ms, p99 {np.percentile(xlat, 99) * 1e3:.3f}'
+              f' ms; twin process CPU {cpu * 100:.1f} % of one core', flush=True)
+        floor = rclpy_floor(ctx, opts.duration, env)
+        print(f'rclpy floor: a process with two raw subscriptions and empty callbacks at 1 kHz'
+              f' each uses {floor * 100:.1f} % of one core (SingleThreadedExecutor); the twin'
+              f' process above: {cpu * 100:.1f} %; load average {os.getloadavg()[0]:.2f}',
+              flush=True)
+        good = search(ctx, basis_file, opts, env, 0.0, 'default config')
+        if opts.block > 0.0:
+            from rclpy.parameter import Parameter
+            blat, bst = in_process(ctx, basis_file, opts.duration,
+                                   [Parameter('compute_block', value=opts.block)])
+            _, bcpu = cross_process(ctx, basis_file, opts.duration, env, opts.block)
+            print(f'with compute_block {opts.block:g} s: in-process latency p50'
+                  f' {np.percentile(blat, 50) * 1e3:.3f} ms, p99'
+                  f' {np.percentile(blat, 99) * 1e3:.3f} ms, skipped {bst["skipped_s"]:.3f} s;'
+                  f' twin process CPU {bcpu * 100:.1f} % of one core', flush=True)
+            search(ctx, basis_file, opts, env, opts.block, f'compute_block {opts.block:g} s')
+    finally:
+        rclpy.shutdown(context=ctx)
+        tmp.cleanup()
+    p50, p99 = np.percentile(lat, 50) * 1e3, np.percentile(lat, 99) * 1e3
+    xp99 = np.percentile(xlat, 99) * 1e3 if xlat.size else float('nan')
+    print(f'node: p50_ms={p50:.3f} p99_ms={p99:.3f} cross_process_p99_ms={xp99:.3f}'
+          f' cpu_pct_1khz={cpu * 100:.1f} twins_realtime={good}')
+
+
+if __name__ == '__main__':
+    main()

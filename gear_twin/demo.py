@@ -1,0 +1,321 @@
+"""
+The ``make demo`` job: the twin on the built-in gear set, end to end, into one output folder.
+
+Steps: precompute (or reuse, cached by the FE hash) the modal basis of the gear set; generate a
+drive cycle (run-up to rated speed, rated power with torque ripple, a load step, a slow speed sweep
+through the mesh resonance) and record it as an input bag; run the live node on it in real time for
+a short stretch (two processes: ``gear_twin_node`` recording its own bag, and ``gear_twin_replay
+--paced`` publishing the input bag); replay the whole cycle through the twin as fast as possible
+into an output bag and a rerun recording; write a PNG summary; print the paper's numbers beside the
+twin's and the ISO 6336 cross-check.
+"""
+
+import argparse
+import math
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+from gear_twin.params import ConfigError, load_gearset
+from gear_twin.resources import default_gearset_path
+import numpy as np
+
+#: The paper's first four eigenfrequencies (Hz), Figs. 4-7.
+PAPER_MODES_HZ = (1631.48, 1650.80, 1755.15, 1849.75)
+#: Steady stretch of the drive cycle's hold at rated power (fractions of its duration): the
+#: default CyclePhases hold runs from 0.2 to 0.45; its first 0.05 is left to settle.
+HOLD = (0.25, 0.45)
+
+
+def _step(text):
+    print(f'\n== {text}', flush=True)
+
+
+def _basis(config, out_dir, cache_dir, preset):
+    """Precompute (or reuse from the cache) the modal basis; return (path, ModalBasis)."""
+    from gear_twin.basis import load_basis
+    from gear_twin.precompute import main as precompute
+
+    gearset = load_gearset(config)
+    from gear_twin.basis import fe_hash
+    path = Path(cache_dir) / f'basis_{fe_hash(gearset, preset, 2)}.npz'
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rc = precompute(['--config', str(config), '--out', str(path), '--preset', preset])
+    if rc != 0:
+        raise RuntimeError(f'gear_twin_precompute failed with exit code {rc}')
+    shutil.copy2(path, Path(out_dir) / 'basis.npz')
+    return path, load_basis(path, gearset=gearset, preset=preset, order=2, config=str(config))
+
+
+def _write_input_bag(directory, t, torque, speed, speed_every=1):
+    """Record the drive cycle as a rosbag2 MCAP bag of torque and speed messages."""
+    from gear_twin.bag import BagRecorder
+    from geometry_msgs.msg import TwistStamped, WrenchStamped
+    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.serialization import serialize_message
+
+    rec = BagRecorder(directory)
+    rec.add_topic('/torque', 'geometry_msgs/msg/WrenchStamped', qos_profile_sensor_data)
+    rec.add_topic('/speed', 'geometry_msgs/msg/TwistStamped', qos_profile_sensor_data)
+    w, v = WrenchStamped(), TwistStamped()
+    w.header.frame_id = v.header.frame_id = 'input_shaft'
+    stamps = np.round(np.asarray(t) * 1e9).astype(np.int64)
+    for i, ns in enumerate(stamps):
+        sec, nsec = divmod(int(ns), 1_000_000_000)
+        w.header.stamp.sec = v.header.stamp.sec = sec
+        w.header.stamp.nanosec = v.header.stamp.nanosec = nsec
+        w.wrench.torque.z = float(torque[i])
+        rec.write('/torque', serialize_message(w), int(ns))
+        if i % speed_every == 0:
+            v.twist.angular.z = float(speed[i])
+            rec.write('/speed', serialize_message(v), int(ns))
+    rec.close()
+    if rec.error:
+        raise RuntimeError(f'input bag {directory}: {rec.error}')
+
+
+def _live_stretch(bag_dir, basis_path, config, out_dir, seconds, start_offset):
+    """
+    Run gear_twin_node against the paced replay of the input bag for a few seconds.
+
+    Two processes, as a user would run them: the node records its own bag; the player
+    publishes the input bag's torque and speed at their recorded timing (restamped onto the
+    wall clock) from start_offset on, and is stopped after seconds.
+    """
+    env = dict(os.environ)
+    env.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+    bindir = Path(sys.executable).parent
+    live_bag = Path(out_dir) / 'live_bag'
+    node = subprocess.Popen(
+        [str(bindir / 'gear_twin_node'), '--ros-args',
+         '-p', f'gearset_config:={config}', '-p', f'basis_file:={basis_path}',
+         '-p', 'record:=true', '-p', f'record_dir:={live_bag}'],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(3.0)   # start-up and discovery before the first paced sample
+    player = subprocess.Popen(
+        [str(bindir / 'gear_twin_replay'), str(bag_dir), '--paced',
+         '--start-offset', str(start_offset), '--no-progress'],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(seconds)
+    for proc in (player, node):
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+    logs = []
+    for proc in (player, node):
+        try:
+            logs.append(proc.communicate(timeout=20)[0])
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            logs.append(proc.communicate()[0])
+    return live_bag, node.returncode, logs[1]
+
+
+def _bag_count(path):
+    """Count the messages per topic of a bag (independent reader: rosbags)."""
+    from rosbags.highlevel import AnyReader
+
+    counts = {}
+    with AnyReader([Path(path)]) as reader:
+        for conn, _, _ in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    return counts
+
+
+def _table(rows, header):
+    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
+    line = '  '.join(h.ljust(w) for h, w in zip(header, widths))
+    out = [line, '  '.join('-' * w for w in widths)]
+    out += ['  '.join(str(c).ljust(w) for c, w in zip(r, widths)) for r in rows]
+    return '\n'.join(out)
+
+
+def read_windows(bag_dir, topic='/window'):
+    """
+    Read the twin's window messages back from an output bag; return a dict of arrays.
+
+    Keys: 't' (s, window end stamps) and '<quantity>' / '<quantity>_peak' / '<quantity>_min' /
+    '<quantity>_mean' for every quantity of gear_twin.node.QUANTITIES (SI units).
+    """
+    from gear_twin.bag import read_messages
+    from gear_twin.node import HEADER, QUANTITIES, STATS
+
+    rows = []
+    for _, _, data, _ in read_messages(bag_dir, topics=[topic]):
+        n = len(HEADER) + len(QUANTITIES) * len(STATS)
+        rows.append(np.frombuffer(bytes(data[-8 * n:]), dtype='<f8'))
+    if not rows:
+        raise RuntimeError(f'{bag_dir}: no {topic} messages')
+    a = np.stack(rows)
+    t = a[:, 0] + 1e-9 * a[:, 1]
+    order = np.argsort(t, kind='stable')
+    a, t = a[order], t[order]
+    m = a[:, len(HEADER):].reshape(len(a), len(QUANTITIES), len(STATS))
+    out = {'t': t}
+    for i, (q, _) in enumerate(QUANTITIES):
+        out[q] = m[:, i, 0]
+        for j, st in enumerate(STATS[1:], start=1):
+            out[f'{q}_{st}'] = m[:, i, j]
+    return out
+
+
+def rated_point_detail(gearset, basis, seconds=0.05):
+    """Run the twin at the rated point from static equilibrium; return its full-rate block."""
+    from gear_twin.twin import Twin
+
+    twin = Twin(gearset, basis=basis)
+    twin.reset(torque=gearset.rating.torque)
+    n = int(round(seconds * twin.rate))
+    return twin.advance(np.full(n, gearset.rating.torque), np.full(n, gearset.rating.speed))
+
+
+def hold_stats(windows, duration):
+    """Steady-state figures at the rated point: means and peaks over the HOLD stretch."""
+    t = windows['t']
+    sel = (t >= HOLD[0] * duration) & (t <= HOLD[1] * duration)
+    if not np.any(sel):
+        return {}
+    return {
+        'force_static_hold': float(np.mean(windows['force_static_mean'][sel])),
+        'force_dynamic_hold_peak': float(np.max(windows['force_dynamic_peak'][sel])),
+        'force_dynamic_hold_mean': float(np.mean(windows['force_dynamic_mean'][sel])),
+        'dynamic_factor_hold_peak': float(np.max(windows['dynamic_factor_peak'][sel])),
+        'root_stress_pinion_hold_peak': float(np.max(windows['root_stress_pinion_peak'][sel])),
+        'root_stress_wheel_hold_peak': float(np.max(windows['root_stress_wheel_peak'][sel])),
+        'contact_stress_hold_peak': float(np.max(windows['contact_stress_peak'][sel])),
+    }
+
+
+def comparison_rows(gearset, basis, summary, rating):
+    """Rows (quantity, paper, twin, note) of the paper-vs-twin table."""
+    from gear_twin.dynamics import build_model, characteristic_roots, characteristic_roots_numeric
+    from gear_twin.geometry import pair_geometry
+
+    geom = pair_geometry(gearset)
+    rows = []
+    for i, f_paper in enumerate(PAPER_MODES_HZ):
+        if basis is not None and i < len(basis.frequencies):
+            f = basis.frequencies[i]
+            rows.append((f'mode {i + 1} (Hz)', f'{f_paper:.2f}', f'{f:.2f}',
+                         f'{100.0 * (f - f_paper) / f_paper:+.1f} %'))
+    n = gearset.rating.speed * 30.0 / math.pi
+    f_mesh = gearset.pinion.teeth * n / 60.0
+    rows.append(('mesh frequency (Hz)', f'{f_mesh:.1f} (z1 n / 60)', f'{f_mesh:.1f}', 'exact'))
+    f_static = gearset.rating.torque / geom.pinion.base_radius
+    rows.append(('static mesh force F_bn (N)', f'{f_static:.1f} (T1 / r_b1)',
+                 f'{summary.get("force_static_hold", float("nan")):.1f}', 'hold phase mean'))
+    rows.append(('dynamic mesh force peak (N)', 'not given',
+                 f'{summary.get("force_dynamic_hold_peak", float("nan")):.1f}',
+                 'hold phase, 7.5 kW / 800 rpm'))
+    rows.append(('dynamic factor (-)', 'not given',
+                 f'{summary.get("dynamic_factor_hold_peak", float("nan")):.3f}',
+                 f'ISO 6336-1 K_v = {rating.k_v:.3f}'))
+    model = build_model(gearset, basis=None)
+    roots = characteristic_roots(model)
+    roots_n = characteristic_roots_numeric(model)
+    mesh_root = roots[np.argmax(np.abs(roots))]
+    mesh_root_n = roots_n[np.argmax(np.abs(roots_n))]
+    rows.append(('eq. 20 mesh root (1/s)', 'solved numerically',
+                 f'{mesh_root.real:.1f} {mesh_root.imag:+.1f}j',
+                 f'numeric {mesh_root_n.real:.1f} {abs(mesh_root_n.imag):+.1f}j, and 0 (double)'))
+    rows.append(('mesh natural frequency (Hz)', 'not given',
+                 f'{abs(mesh_root.imag) / (2 * math.pi):.1f}', 'damped, from eq. 20'))
+    rows.append(('root stress pinion (MPa)', f'ISO s_F0 {rating.sigma_f0[0] / 1e6:.1f}',
+                 f'{summary.get("root_stress_pinion_hold_peak", float("nan")) / 1e6:.1f}',
+                 'twin peak, hold phase'))
+    rows.append(('root stress wheel (MPa)', f'ISO s_F0 {rating.sigma_f0[1] / 1e6:.1f}',
+                 f'{summary.get("root_stress_wheel_hold_peak", float("nan")) / 1e6:.1f}',
+                 'twin peak, hold phase'))
+    rows.append(('contact stress (MPa)', f'ISO s_H0 {rating.sigma_h0 / 1e6:.1f}',
+                 f'{summary.get("contact_stress_hold_peak", float("nan")) / 1e6:.1f}',
+                 'twin peak, hold phase'))
+    return rows
+
+
+def main(argv=None):
+    """Entry point of gear_twin_demo (``make demo``); returns the exit code."""
+    ap = argparse.ArgumentParser(prog='gear_twin_demo', description=__doc__.split('\n')[1])
+    ap.add_argument('--config', default=str(default_gearset_path()), help='gear-set YAML')
+    ap.add_argument('--out', default='out/demo', help='output folder')
+    ap.add_argument('--cache-dir', default='cache', help='folder of cached modal bases')
+    ap.add_argument('--preset', default='coarse',
+                    help='FE mesh preset: coarse (default: about the dof count of the'
+                         ' paper), medium, paper')
+    ap.add_argument('--duration', type=float, default=60.0, help='drive cycle length (s)')
+    ap.add_argument('--rate', type=float, default=1000.0, help='input sample rate (Hz)')
+    ap.add_argument('--live-seconds', type=float, default=5.0,
+                    help='real-time stretch through the live node (s); 0: skip')
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        gearset = load_gearset(args.config)
+    except ConfigError as exc:
+        print(f'gear_twin_demo: {exc}', file=sys.stderr)
+        return 2
+
+    _step(f'1/6 modal basis of {gearset.name} (preset {args.preset}, cached by FE hash)')
+    basis_path, basis = _basis(args.config, out, args.cache_dir, args.preset)
+
+    _step(f'2/6 drive cycle: {args.duration:g} s at {args.rate:g} Hz -> input bag')
+    from gear_twin.drive import drive_cycle
+    t, torque, speed = drive_cycle(gearset, args.duration, args.rate)
+    in_bag = out / 'input_bag'
+    shutil.rmtree(in_bag, ignore_errors=True)
+    _write_input_bag(in_bag, t, torque, speed)
+    print(f'{in_bag}: {_bag_count(in_bag)}')
+
+    if args.live_seconds > 0:
+        _step(f'3/6 live node, {args.live_seconds:g} s in real time (node + paced replay)')
+        shutil.rmtree(out / 'live_bag', ignore_errors=True)
+        live_bag, rc, log = _live_stretch(in_bag, basis_path, args.config, out,
+                                          args.live_seconds, HOLD[0] * args.duration)
+        tail = '\n'.join(log.strip().splitlines()[-5:])
+        print(f'node exit code {rc}; last lines of its log:\n{tail}')
+        try:
+            print(f'{live_bag}: {_bag_count(live_bag)}')
+        except Exception as exc:  # noqa: B902 - report any reader failure, keep the demo going
+            print(f'{live_bag}: not readable ({exc})')
+    else:
+        _step('3/6 live node skipped (--live-seconds 0)')
+
+    _step('4/6 replay of the whole cycle through the twin -> output bag + rerun recording')
+    from gear_twin.replay import replay_bag
+    replay_dir = out / 'replay_bag'
+    shutil.rmtree(replay_dir, ignore_errors=True)
+    rrd = out / 'twin.rrd'
+    summary = replay_bag(in_bag, gearset, basis=basis, out_dir=replay_dir, rerun_path=rrd,
+                         progress=True)
+    print(summary.text())
+    windows = read_windows(replay_dir)
+
+    _step('5/6 PNG summary')
+    from gear_twin.iso6336 import rate_gearset
+    from gear_twin.plot import summary_png
+    rating = rate_gearset(gearset)
+    series = {'t': windows['t']}
+    for q in ('force_dynamic', 'dynamic_factor', 'root_stress_pinion', 'root_stress_wheel',
+              'contact_stress', 'mesh_frequency', 'torque', 'speed'):
+        series[q] = windows[f'{q}_peak']   # the peak of each window: no extreme is lost
+    series['force_static'] = windows['force_static_mean']
+    png = summary_png(out / 'summary.png', series, basis=basis, rating=rating,
+                      title=f'gear_twin demo: {gearset.name}, {args.duration:g} s drive cycle',
+                      detail=rated_point_detail(gearset, basis))
+    print(png)
+
+    _step('6/6 the paper beside the twin')
+    stats = hold_stats(windows, args.duration)
+    print(_table(comparison_rows(gearset, basis, stats, rating),
+                 ('quantity', 'paper / reference', 'gear_twin', 'note')))
+    print(f'\nfiles: {in_bag.name}/ (inputs), live_bag/ (live node), {replay_dir.name}/'
+          f' (replay: inputs + outputs), {rrd.name} (rerun), {png.name}, basis.npz')
+    print(f'\noutput folder: {out}  ({time.perf_counter() - t_start:.0f} s)')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

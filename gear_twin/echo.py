@@ -1,0 +1,194 @@
+"""
+``gear_twin_echo <topic>``: print the messages of a topic, like ``ros2 topic echo``.
+
+The message type is discovered from the ROS graph (waiting up to ``--timeout`` s for a
+publisher), the subscription QoS adapts to the publishers' (reliable and transient local only if
+every publisher offers it, as ``ros2 topic echo`` does), and each message is printed as YAML-like
+text followed by ``---``. ``--field a.b`` prints one field, ``--once``/``--count N`` stop early,
+``--csv`` prints one line per message with the flattened numeric fields.
+"""
+
+import argparse
+import importlib
+import sys
+import time
+
+
+def message_class(type_name):
+    """Return the Python class of a ROS type name like ``geometry_msgs/msg/WrenchStamped``."""
+    parts = type_name.split('/')
+    if len(parts) == 2:
+        parts = [parts[0], 'msg', parts[1]]
+    if len(parts) != 3:
+        raise ValueError(f'not a message type name: {type_name!r}')
+    module = importlib.import_module(f'{parts[0]}.{parts[1]}')
+    return getattr(module, parts[2])
+
+
+def _is_msg(value):
+    return hasattr(value, 'get_fields_and_field_types')
+
+
+def to_lines(msg, indent=0):
+    """Return the YAML-like lines of a message (nested messages indented, arrays inline)."""
+    pad = '  ' * indent
+    lines = []
+    for name in msg.get_fields_and_field_types():
+        value = getattr(msg, name)
+        if _is_msg(value):
+            lines.append(f'{pad}{name}:')
+            lines.extend(to_lines(value, indent + 1))
+        elif isinstance(value, (list, tuple)) and value and _is_msg(value[0]):
+            lines.append(f'{pad}{name}:')
+            for item in value:
+                sub = to_lines(item, indent + 2)
+                sub[0] = f'{pad}- ' + sub[0].lstrip()
+                lines.extend(sub)
+        else:
+            lines.append(f'{pad}{name}: {_scalar(value)}')
+    return lines
+
+
+def _scalar(value):
+    if isinstance(value, str):
+        return repr(value) if value == '' or value.strip() != value else value
+    if isinstance(value, float):
+        return repr(value)
+    if hasattr(value, 'tolist'):
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        return '[' + ', '.join(_scalar(v) for v in value) + ']'
+    return str(value)
+
+
+def flatten(msg, prefix=''):
+    """Return [(dotted name, number)] of every numeric leaf (arrays by index)."""
+    out = []
+    for name in msg.get_fields_and_field_types():
+        value = getattr(msg, name)
+        key = prefix + name
+        if _is_msg(value):
+            out.extend(flatten(value, key + '.'))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            out.append((key, value))
+        elif hasattr(value, '__len__') and not isinstance(value, (str, bytes)):
+            for i, v in enumerate(value):
+                if _is_msg(v):
+                    out.extend(flatten(v, f'{key}[{i}].'))
+                elif isinstance(v, (int, float)):
+                    out.append((f'{key}[{i}]', v))
+    return out
+
+
+def get_field(msg, path):
+    """Return the value of a dotted field path (``wrench.force.x``; ``data[3]`` indexes)."""
+    value = msg
+    for part in path.split('.'):
+        index = None
+        if part.endswith(']') and '[' in part:
+            part, index = part[:-1].split('[')
+        value = getattr(value, part)
+        if index is not None:
+            value = value[int(index)]
+    return value
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog='gear_twin_echo',
+                                description='Print the messages of a ROS 2 topic.')
+    p.add_argument('topic', help='topic name (relative names resolve in --namespace)')
+    p.add_argument('type', nargs='?', default='',
+                   help='message type (default: discovered from the graph)')
+    p.add_argument('--namespace', default='', help='namespace to resolve relative names in')
+    p.add_argument('--field', default='', help='print only this dotted field')
+    p.add_argument('--count', type=int, default=0, help='stop after N messages (0: never)')
+    p.add_argument('--once', action='store_true', help='stop after one message')
+    p.add_argument('--csv', action='store_true', help='one line of numeric fields per message')
+    p.add_argument('--timeout', type=float, default=10.0,
+                   help='seconds to wait for a publisher when the type is not given')
+    return p
+
+
+def discover(node, topic, timeout):
+    """Return (type name, [publisher QoS profiles]) of a topic, waiting up to timeout s."""
+    import rclpy
+    end = time.monotonic() + timeout
+    while True:
+        types = dict(node.get_topic_names_and_types())
+        if topic in types:
+            infos = node.get_publishers_info_by_topic(topic)
+            return types[topic][0], [i.qos_profile for i in infos]
+        if time.monotonic() > end:
+            return None, []
+        rclpy.spin_once(node, timeout_sec=0.1)
+
+
+def adapted_qos(profiles):
+    """Return a subscription QoS compatible with all offered profiles (ros2 topic echo rule)."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    qos = QoSProfile(depth=100)
+    if profiles and all(p.reliability == ReliabilityPolicy.RELIABLE for p in profiles):
+        qos.reliability = ReliabilityPolicy.RELIABLE
+    else:
+        qos.reliability = ReliabilityPolicy.BEST_EFFORT
+    if profiles and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in profiles):
+        qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+    else:
+        qos.durability = DurabilityPolicy.VOLATILE
+    return qos
+
+
+def main(args=None):
+    """Run ``gear_twin_echo``."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.utilities import remove_ros_args
+    argv = sys.argv if args is None else args
+    opts = _parser().parse_args(remove_ros_args(argv)[1:])
+    limit = 1 if opts.once else opts.count
+    rclpy.init(args=argv)
+    node = rclpy.create_node('gear_twin_echo', namespace=opts.namespace or None,
+                             start_parameter_services=False)
+    status = 0
+    try:
+        topic = node.resolve_topic_name(opts.topic)
+        type_name, profiles = (opts.type, node.get_publishers_info_by_topic(topic)) \
+            if opts.type else discover(node, topic, opts.timeout)
+        if not type_name:
+            print(f'gear_twin_echo: no publisher of {topic} within {opts.timeout:g} s; give'
+                  ' the type to wait longer', file=sys.stderr)
+            return 1
+        if not isinstance(profiles, list):
+            profiles = []
+        profiles = [getattr(p, 'qos_profile', p) for p in profiles]
+        cls = message_class(type_name)
+        seen = [0]
+
+        def on_msg(msg):
+            if opts.field:
+                print(_scalar(get_field(msg, opts.field)), flush=True)
+            elif opts.csv:
+                flat = flatten(msg)
+                if seen[0] == 0:
+                    print(','.join(k for k, _ in flat))
+                print(','.join(repr(v) for _, v in flat), flush=True)
+            else:
+                print('\n'.join(to_lines(msg)) + '\n---', flush=True)
+            seen[0] += 1
+
+        node.create_subscription(cls, topic, on_msg, adapted_qos(profiles))
+        while rclpy.ok() and (not limit or seen[0] < limit):
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, ImportError, AttributeError) as exc:
+        print(f'gear_twin_echo: {exc}', file=sys.stderr)
+        status = 2
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
+
+if __name__ == '__main__':
+    sys.exit(main())

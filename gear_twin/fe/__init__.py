@@ -1,0 +1,5 @@
+"""Finite-element model of the gear pair: tooth profile, meshing, assembly, solve, export."""
+
+from gear_twin.fe.mesh import GearMesh, mesh_annulus, mesh_box, mesh_gear_pair, mesh_single_gear
+
+__all__ = ['GearMesh', 'mesh_annulus', 'mesh_box', 'mesh_gear_pair', 'mesh_single_gear']

@@ -1,0 +1,311 @@
+"""
+Sparse factorisations and the shift-invert eigen solve (K - w^2 M) q = 0.
+
+Two interchangeable factorisations of a symmetric sparse matrix A:
+- 'pardiso': Intel MKL PARDISO through pypardiso's ctypes binding, factorised once as a
+  symmetric matrix (upper triangle, Cholesky for positive definite A); solves call the
+  back-substitution phase directly, without pypardiso's per-call matrix hashing.
+- 'scipy': SuperLU (scipy.sparse.linalg.splu), always available, slower on 3D meshes.
+The eigen solve is ARPACK (scipy eigsh) in shift-invert mode with the factorisation of
+K - sigma M as OPinv; modes are mass-normalised.
+"""
+
+from dataclasses import dataclass
+import time
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+SOLVERS = ('pardiso', 'scipy')
+
+
+class FactorisationError(RuntimeError):
+    """A factorisation failed (singular or indefinite matrix where it must not be)."""
+
+
+def pardiso_available():
+    """Return True when pypardiso and its MKL library load."""
+    try:
+        import pypardiso
+        pypardiso.PyPardisoSolver()
+    except (ImportError, OSError):
+        return False
+    return True
+
+
+class _PardisoFactor:
+    """PARDISO factorisation of a symmetric CSR matrix (kept until free())."""
+
+    def __init__(self, a, positive_definite):
+        from pypardiso import PyPardisoSolver
+        upper = sp.triu(a, format='csr')
+        upper.sort_indices()
+        upper.sum_duplicates()
+        if np.any(np.diff(upper.indptr) == 0):
+            raise FactorisationError('matrix has empty rows (unconstrained dofs?)')
+        self._solver = PyPardisoSolver(mtype=2 if positive_definite else -2)
+        # Non-default iparm: METIS nested dissection, no iterative refinement (the default
+        # two refinement steps per solve made back-substitution 4x slower, for residuals that
+        # are already ~1e-10), report nnz(L).
+        iparm = self._solver.iparm
+        iparm[0], iparm[1], iparm[7], iparm[9], iparm[17] = 1, 2, 0, 8, -1
+        self._a = upper
+        self._ia = (upper.indptr + 1).astype(np.int32)
+        self._ja = (upper.indices + 1).astype(np.int32)
+        self.n = a.shape[0]
+        self._call(12, np.zeros((self.n, 1)))
+        self.factor_nnz = int(iparm[17])
+
+    def _call(self, phase, b):
+        import ctypes
+        s = self._solver
+        b = np.asfortranarray(b, dtype=np.float64)
+        x = np.zeros_like(b)
+        err = ctypes.c_int32(0)
+        i32 = ctypes.POINTER(ctypes.c_int32)
+        f64 = ctypes.POINTER(ctypes.c_double)
+        s._mkl_pardiso(s.pt.ctypes.data_as(ctypes.POINTER(s._pt_type[0])),
+                       ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(1)),
+                       ctypes.byref(ctypes.c_int32(s.mtype)), ctypes.byref(ctypes.c_int32(phase)),
+                       ctypes.byref(ctypes.c_int32(self.n)), self._a.data.ctypes.data_as(f64),
+                       self._ia.ctypes.data_as(i32), self._ja.ctypes.data_as(i32),
+                       s.perm.ctypes.data_as(i32),
+                       ctypes.byref(ctypes.c_int32(b.shape[1] if b.ndim == 2 else 1)),
+                       s.iparm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(0)),
+                       b.ctypes.data_as(f64), x.ctypes.data_as(f64), ctypes.byref(err))
+        if err.value != 0:
+            hint = {-4: 'zero pivot (singular matrix)', -2: 'out of memory',
+                    -3: 'reordering problem'}.get(err.value, 'see the MKL PARDISO manual')
+            raise FactorisationError(f'PARDISO error {err.value}: {hint}')
+        return x
+
+    def solve(self, b):
+        """Solve A x = b for b (n,) or (n, m)."""
+        b = np.asarray(b, dtype=np.float64)
+        x = self._call(33, b.reshape(self.n, -1))
+        return x.reshape(b.shape)
+
+    def free(self):
+        """Release PARDISO's memory."""
+        self._call(-1, np.zeros((self.n, 1)))
+
+
+class _SuperLUFactor:
+    """SuperLU factorisation (scipy), the always-available fallback."""
+
+    def __init__(self, a):
+        try:
+            self._lu = sla.splu(a.tocsc(), permc_spec='MMD_AT_PLUS_A',
+                                options={'SymmetricMode': True})
+        except RuntimeError as exc:
+            raise FactorisationError(f'SuperLU: {exc}') from None
+        self.n = a.shape[0]
+
+    def solve(self, b):
+        """Solve A x = b for b (n,) or (n, m)."""
+        return self._lu.solve(np.asarray(b, dtype=np.float64))
+
+    def free(self):
+        """Drop the factors."""
+        self._lu = None
+
+
+def factorise(a, solver='pardiso', positive_definite=True):
+    """
+    Factorise the symmetric sparse matrix a with 'pardiso' or 'scipy' (SuperLU).
+
+    Returns an object with solve(b) and free(). 'pardiso' falls back to SuperLU only if the
+    MKL library cannot be loaded; a numerical failure is raised as FactorisationError.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f'solver {solver!r}: allowed {", ".join(SOLVERS)}')
+    a = sp.csr_matrix(a)
+    if solver == 'pardiso' and pardiso_available():
+        return _PardisoFactor(a, positive_definite)
+    return _SuperLUFactor(a)
+
+
+@dataclass(frozen=True)
+class ModalResult:
+    """Eigenpairs of (K - w^2 M) q = 0: mass-normalised shapes on the matrices' dofs."""
+
+    omega2: np.ndarray           # (k,) eigenvalues w^2 (rad^2/s^2), ascending
+    shapes: np.ndarray           # (ndof, k) mass-normalised modes
+    residual_mass: float         # max |Phi^T M Phi - I|
+    residual_stiffness: float    # max |Phi^T K Phi - diag(w^2)| / w^2 (scaled per column)
+    residual_equation: float     # max ||K phi - w^2 M phi|| / ||K phi||
+    solver: str
+    seconds_factorise: float
+    seconds_solve: float
+
+    @property
+    def frequencies_hz(self):
+        """Natural frequencies (Hz); negative round-off eigenvalues give 0."""
+        return np.sqrt(np.clip(self.omega2, 0.0, None)) / (2.0 * np.pi)
+
+
+def orthogonality_residuals(k, m, phi, omega2, floor=None):
+    """
+    Return the paper's eq. 12 residuals of the modes phi (ndof, k).
+
+    (max |Phi^T M Phi - I|, max |Phi^T K Phi - diag(w^2)| / max(w_j^2, floor), max relative
+    equation residual). floor defaults to 1e-6 of the largest w^2 (rigid modes have w^2 ~ 0).
+    """
+    kp, mp = k @ phi, m @ phi
+    gm = phi.T @ mp
+    gk = phi.T @ kp
+    if floor is None:
+        floor = 1e-6 * max(float(np.max(np.abs(omega2))), 1e-300)
+    scale = np.maximum(np.abs(omega2), floor)
+    r_m = float(np.max(np.abs(gm - np.eye(len(omega2)))))
+    r_k = float(np.max(np.abs(gk - np.diag(omega2)) / np.sqrt(scale[:, None] * scale[None, :])))
+    res = kp - mp * omega2[None, :]
+    denom = np.maximum(np.linalg.norm(kp, axis=0), floor * np.linalg.norm(mp, axis=0))
+    r_e = float(np.max(np.linalg.norm(res, axis=0) / denom))
+    return r_m, r_k, r_e
+
+
+class _single_threaded_openblas:
+    """
+    Limit OpenBLAS to one thread while ARPACK iterates (no-op without threadpoolctl).
+
+    ARPACK's reorthogonalisation is BLAS-2 on tall, thin blocks (memory bound): on 2 shared
+    cores OpenBLAS threads only spin against the PARDISO (MKL) solves, measured 4x slower.
+    """
+
+    def __enter__(self):
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:
+            self._ctx = None
+            return self
+        self._ctx = ThreadpoolController().select(internal_api='openblas').limit(limits=1)
+        return self
+
+    def __exit__(self, *exc):
+        if self._ctx is not None:
+            self._ctx.restore_original_limits()
+        return False
+
+
+def _m_orthonormalise(x, m):
+    """Return an M-orthonormal basis of the columns of x (rank-revealing, via eigh)."""
+    g = x.T @ (m @ x)
+    g = 0.5 * (g + g.T)
+    w, v = np.linalg.eigh(g)
+    keep = w > 1e-12 * w.max()
+    return x @ (v[:, keep] / np.sqrt(w[keep]))
+
+
+def block_krylov_modes(k, m, n_modes, solve, tol=1e-12, block=None, max_blocks=40,
+                       seed=12345):
+    """
+    Lowest modes of (K - w^2 M) phi = 0 by block shift-invert Lanczos with Rayleigh-Ritz.
+
+    k is the (shifted) stiffness K - shift M, solve its factorisation. The subspace grows by
+    one block solve(M X) per step (multiple right-hand sides: a sparse direct back-substitution
+    costs little more for 20 vectors than for one, being bound by reading the factor), fully
+    M-reorthogonalised (classical Gram-Schmidt twice). The projected operator
+    T = B^T M K^-1 M B comes from the same solves; its largest Ritz values are 1 / w^2. The
+    iteration stops when the n_modes Ritz values change by less than tol (relative) between
+    steps; the Ritz vectors then get one more inverse-iteration step (one block solve, which
+    removes the high-frequency round-off that dominates ||K phi - w^2 M phi||) and a final
+    Rayleigh-Ritz on that block. Returns (w^2 (n_modes,), phi (n, n_modes)), phi M-orthonormal.
+    """
+    n = k.shape[0]
+    b = int(block or min(max(n_modes, 8), 24))
+    rng = np.random.default_rng(seed)
+    x = solve(m @ rng.standard_normal((n, b)))
+    basis = np.empty((n, 0))
+    t = np.zeros((0, 0))
+    old = None
+    for _ in range(max_blocks):
+        for _pass in range(2):
+            if basis.shape[1]:
+                x = x - basis @ (basis.T @ (m @ x))
+        x = _m_orthonormalise(x, m)
+        if x.shape[1] == 0:
+            break
+        basis = np.hstack([basis, x])
+        w_new = solve(m @ x)                                  # K^-1 M x
+        col = basis.T @ (m @ w_new)                           # (D, b)
+        d, nb = basis.shape[1], x.shape[1]
+        grown = np.zeros((d, d))
+        grown[:d - nb, :d - nb] = t
+        grown[:, d - nb:] = col
+        grown[d - nb:, :] = col.T
+        t = grown
+        if d >= n_modes + b:
+            theta, y = np.linalg.eigh(0.5 * (t + t.T))
+            theta = theta[::-1][:n_modes + b // 2]
+            if old is not None and np.all(np.abs(theta[:n_modes] - old[:n_modes])
+                                          <= tol * np.abs(theta[:n_modes])):
+                y = y[:, ::-1][:, :n_modes + b // 2]
+                z = _m_orthonormalise(solve(m @ (basis @ y)), m)       # purify
+                z = _m_orthonormalise(z, m)
+                kz = z.T @ (k @ z)
+                w, v = np.linalg.eigh(0.5 * (kz + kz.T))
+                return w[:n_modes], z @ v[:, :n_modes]
+            old = theta
+        x = w_new
+    raise RuntimeError(f'block Lanczos: Ritz values not converged after {basis.shape[1]}'
+                       ' vectors')
+
+
+def modes(k, m, n_modes, solver='pardiso', shift=0.0, tol=1e-10, progress=None, factor=None,
+          method='arpack'):
+    """
+    Compute the n_modes lowest modes of (K - w^2 M) q = 0 by shift-invert about shift (rad^2/s^2).
+
+    shift must lie below the first eigenvalue so that K - shift M is positive definite; use a
+    small negative shift for a free (unconstrained) body. progress(stage) is called with
+    'factorise' and 'solve' as they start. factor: an existing factorise() result of
+    K - shift M to reuse (it is not freed); otherwise one is made and freed. method: 'arpack'
+    (scipy eigsh, shift-invert mode, OPinv = the factorisation; tol on the Ritz values) or
+    'block' (block_krylov_modes; tol on the Ritz-value changes, at most 1e-12). Returns a
+    ModalResult.
+    """
+    if n_modes < 1:
+        raise ValueError(f'n_modes = {n_modes!r}: must be >= 1')
+    ndof = k.shape[0]
+    if n_modes >= ndof - 1:
+        raise ValueError(f'n_modes = {n_modes}: must be below the number of free dofs - 1'
+                         f' ({ndof - 1})')
+    k = sp.csr_matrix(k)
+    m = sp.csr_matrix(m)
+    if progress:
+        progress('factorise')
+    t0 = time.perf_counter()
+    fac = factor if factor is not None else factorise((k - shift * m).tocsr(), solver,
+                                                      positive_definite=shift <= 0.0)
+    t1 = time.perf_counter()
+    if progress:
+        progress('solve')
+    if method == 'block':
+        ks = (k - shift * m).tocsr() if shift else k
+        w, phi = block_krylov_modes(ks, m, n_modes, fac.solve, tol=min(tol, 1e-12))
+        w = w + shift
+    elif method == 'arpack':
+        op = sla.LinearOperator((ndof, ndof), matvec=fac.solve, matmat=fac.solve,
+                                dtype=np.float64)
+        ncv = min(ndof - 1, max(2 * n_modes + 1, n_modes + 20))
+        v0 = np.random.default_rng(12345).standard_normal(ndof)
+        with _single_threaded_openblas():
+            w, phi = sla.eigsh(k, k=n_modes, M=m, sigma=shift, which='LM', OPinv=op, tol=tol,
+                               ncv=ncv, v0=v0)
+    else:
+        raise ValueError(f'method {method!r}: allowed arpack, block')
+    t2 = time.perf_counter()
+    if factor is None:
+        fac.free()
+    order = np.argsort(w)
+    w, phi = w[order], phi[:, order]
+    phi = phi / np.sqrt(np.einsum('ij,ij->j', phi, m @ phi))[None, :]
+    big = np.argmax(np.abs(phi), axis=0)                 # deterministic sign: largest entry > 0
+    phi *= np.sign(phi[big, np.arange(phi.shape[1])])[None, :]
+    r_m, r_k, r_e = orthogonality_residuals(k, m, phi, w)
+    used = 'pardiso' if isinstance(fac, _PardisoFactor) else 'scipy'
+    return ModalResult(omega2=w, shapes=phi, residual_mass=r_m, residual_stiffness=r_k,
+                       residual_equation=r_e, solver=used, seconds_factorise=t1 - t0,
+                       seconds_solve=t2 - t1)

@@ -1,0 +1,381 @@
+"""
+Stamped input streams of the twin: validation, rejection by reason, stale detection, resampling.
+
+Pure Python/numpy (no ROS), used by the node and reusable by replay. Two scalar streams,
+input-shaft torque (N m) and input-shaft speed (rad/s), arrive with header stamps (integer ns)
+at their own, possibly irregular rates. :class:`InputSync` validates every sample, keeps the
+accepted ones in bounded buffers and resamples both onto the twin's fixed internal grid.
+
+Rules (each rejection is counted by the reason named in :data:`REJECT_REASONS`, first match wins):
+
+* ``non_finite``: NaN or Inf value.
+* ``wrong_frame``: ``frame_id`` differs from the configured one (empty configured frame: any).
+* ``stamp_future``: stamp more than ``max_future`` s ahead of the receiver's clock (0 disables).
+* ``stamp_duplicate``: stamp equal to the newest accepted stamp of the stream.
+* ``stamp_out_of_order``: older than the newest accepted stamp by less than ``backward_jump`` s.
+* ``stamp_backwards``: older by ``backward_jump`` s or more (a clock reset). When every stream
+  has sent only such samples for ``stale_timeout`` s, :meth:`InputSync.maybe_resync` restarts the
+  time base (event ``time_reset``) so the twin follows the new clock.
+* ``reverse_speed``: negative speed. The twin's mesh phase runs forward only (the dynamics core
+  requires speed >= 0), and on a unidirectional rig a negative reading is far more often a sign
+  error than a real reversal. For a stage that really runs in reverse, feed the negated speed and
+  torque: spur teeth cut by a symmetric rack make reverse running the mirror image of forward
+  running. (``StreamLimits(allow_negative=True)`` accepts negative values for other cores.)
+  Zero speed is always valid: the stage stands still, the mesh phase stops and the mesh still
+  carries the static load.
+* ``speed_limit`` / ``torque_limit``: magnitude beyond ``rating.max_speed_factor`` x rated speed or
+  ``rating.max_torque_factor`` x rated torque (negative torque, the coast flank, is valid).
+* ``missing_field``: a JointState without the named joint or its velocity/effort (set by the node).
+* ``malformed``: a message whose bytes cannot be decoded (set by the node).
+* ``overflow``: the stream's bounded buffer is full (the other stream lags far behind).
+
+Events that are counted but do not reject data: ``burst`` (``burst_count`` messages received
+within ``burst_window`` s of wall time), ``gap`` (accepted samples more than ``max_gap`` s apart),
+``time_reset`` (see above).
+
+Resampling. The grid origin is the first instant both streams cover (rounded up to a whole grid
+step when the step is an integer number of ns); grid step k >= 1 sits at ``origin + k / rate``.
+``linear`` interpolates each stream linearly between its samples; ``hold`` keeps the value of the
+newest sample at or before each grid instant (zero-order hold). Either way the grid advances only
+up to the newest stamp that every live stream covers, so the result depends on the stamps alone,
+not on arrival order or timing, and equals an offline resampling of the same samples. A stream is
+stale when no sample was accepted for ``stale_timeout`` s of wall time (or none ever arrived); it
+is then held at its last value, the grid follows the live streams and the steps are flagged stale.
+"""
+
+from bisect import bisect_right
+from collections import deque
+from dataclasses import dataclass
+import math
+
+from gear_twin.params import ConfigError
+import numpy as np
+
+REJECT_REASONS = ('non_finite', 'wrong_frame', 'stamp_future', 'stamp_duplicate',
+                  'stamp_out_of_order', 'stamp_backwards', 'reverse_speed', 'speed_limit',
+                  'torque_limit', 'missing_field', 'malformed', 'overflow')
+EVENTS = ('burst', 'gap', 'time_reset')
+INTERPOLATIONS = ('linear', 'hold')
+
+
+@dataclass(frozen=True)
+class StreamLimits:
+    """Value limits of one stream, in the stream's SI unit."""
+
+    abs_max: float                  # reject |value| > abs_max
+    abs_max_reason: str             # reason counted for that
+    allow_negative: bool = True     # False: reject value < 0 with negative_reason
+    negative_reason: str = 'reverse_speed'
+
+    def __post_init__(self):
+        if not (self.abs_max > 0.0):
+            raise ConfigError(f'input limit abs_max = {self.abs_max!r}: allowed range (0, inf]')
+        for r in (self.abs_max_reason, self.negative_reason):
+            if r not in REJECT_REASONS:
+                raise ConfigError(f'input limit reason {r!r}: allowed {", ".join(REJECT_REASONS)}')
+
+
+def limits_from_gearset(gearset, allow_reverse=False):
+    """Return (torque, speed) StreamLimits from the gear set's rating."""
+    r = gearset.rating
+    torque = StreamLimits(r.max_torque_factor * r.torque, 'torque_limit')
+    speed = StreamLimits(r.max_speed_factor * r.speed, 'speed_limit',
+                         allow_negative=bool(allow_reverse))
+    return torque, speed
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """Resampling and validation settings (times in s, rate in Hz)."""
+
+    rate: float                     # internal grid rate of the twin (Hz)
+    interpolation: str = 'linear'   # linear | hold
+    stale_timeout: float = 0.5      # wall time without accepted samples before a stream is stale
+    max_future: float = 1.0         # reject stamps this far ahead of the receiver clock; 0: off
+    backward_jump: float = 1.0      # older by at least this: stamp_backwards, else out_of_order
+    max_gap: float = 0.5            # count a gap event when accepted samples are further apart
+    burst_count: int = 200          # this many messages ...
+    burst_window: float = 0.01      # ... within this wall time count one burst event
+    max_samples: int = 100000       # bounded buffer per stream (samples)
+    frame_id: str = ''              # required header frame_id; empty: accept any
+
+    def __post_init__(self):
+        def check(name, value, low, high):
+            if not (isinstance(value, (int, float)) and math.isfinite(value)
+                    and low <= value <= high):
+                raise ConfigError(f'{name} = {value!r}: allowed range [{low:g}, {high:g}]')
+        check('internal rate', self.rate, 100.0, 1e7)
+        if self.interpolation not in INTERPOLATIONS:
+            raise ConfigError(f'interpolation = {self.interpolation!r}: allowed'
+                              f' {", ".join(INTERPOLATIONS)}')
+        check('stale_timeout', self.stale_timeout, 1e-3, 3600.0)
+        check('max_future', self.max_future, 0.0, 1e6)
+        check('backward_jump', self.backward_jump, 0.0, 1e6)
+        check('max_gap', self.max_gap, 1e-6, 1e6)
+        check('burst_count', self.burst_count, 2, 1e6)
+        check('burst_window', self.burst_window, 0.0, 10.0)
+        check('max_samples', self.max_samples, 16, 1e8)
+
+
+class StampedStream:
+    """
+    One validated, bounded buffer of (stamp ns, value) samples with its counters.
+
+    Accepted stamps are strictly increasing. ``counts`` holds rejections by reason, ``events``
+    the non-rejecting events, ``accepted`` the number of accepted samples.
+    """
+
+    def __init__(self, name, limits, config):
+        self.name = name
+        self.limits = limits
+        self.config = config
+        self.counts = dict.fromkeys(REJECT_REASONS, 0)
+        self.events = dict.fromkeys(('burst', 'gap'), 0)
+        self.accepted = 0
+        self.received = 0
+        self._recent = deque(maxlen=int(config.burst_count))
+        self._in_burst = False
+        self.clear()
+
+    def clear(self):
+        """Drop all samples and the stamp history (counters are kept)."""
+        self._t = []
+        self._v = []
+        self.first_stamp = None
+        self.last_stamp = None
+        self.last_value = None
+        self.last_receive = None
+        self.backwards_since = None
+
+    def __len__(self):
+        """Return the number of buffered samples."""
+        return len(self._t)
+
+    def reject(self, reason):
+        """Count a rejection by reason (for checks made outside the stream) and return it."""
+        self.received += 1
+        self.counts[reason] += 1
+        return reason
+
+    def push(self, stamp_ns, value, receive_s, frame_id=None, clock_ns=None):
+        """
+        Validate one sample and buffer it.
+
+        stamp_ns: header stamp (int ns); value: SI value; receive_s: receiver wall time (s);
+        frame_id: header frame (None: not checked); clock_ns: receiver clock for the future check
+        (None: not checked). Return None when accepted, else the rejection reason.
+        """
+        cfg = self.config
+        self.received += 1
+        recent = self._recent
+        recent.append(receive_s)
+        if len(recent) == recent.maxlen and receive_s - recent[0] <= cfg.burst_window:
+            if not self._in_burst:
+                self.events['burst'] += 1
+                self._in_burst = True
+        else:
+            self._in_burst = False
+        reason = None
+        if not math.isfinite(value):
+            reason = 'non_finite'
+        elif cfg.frame_id and frame_id is not None and frame_id != cfg.frame_id:
+            reason = 'wrong_frame'
+        elif (clock_ns is not None and cfg.max_future > 0.0
+              and stamp_ns > clock_ns + cfg.max_future * 1e9):
+            reason = 'stamp_future'
+        elif self.last_stamp is not None and stamp_ns <= self.last_stamp:
+            if stamp_ns == self.last_stamp:
+                reason = 'stamp_duplicate'
+            elif self.last_stamp - stamp_ns < cfg.backward_jump * 1e9:
+                reason = 'stamp_out_of_order'
+            else:
+                reason = 'stamp_backwards'
+                if self.backwards_since is None:
+                    self.backwards_since = receive_s
+        elif value < 0.0 and not self.limits.allow_negative:
+            reason = self.limits.negative_reason
+        elif abs(value) > self.limits.abs_max:
+            reason = self.limits.abs_max_reason
+        elif len(self._t) >= cfg.max_samples:
+            reason = 'overflow'
+        if reason is not None:
+            self.counts[reason] += 1
+            return reason
+        if self.last_stamp is None:
+            self.first_stamp = stamp_ns
+        elif stamp_ns - self.last_stamp > cfg.max_gap * 1e9:
+            self.events['gap'] += 1
+        self._t.append(stamp_ns)
+        self._v.append(float(value))
+        self.last_stamp = stamp_ns
+        self.last_value = float(value)
+        self.last_receive = receive_s
+        self.backwards_since = None
+        self.accepted += 1
+        return None
+
+    def stale(self, now_s, since_s):
+        """Return True when no sample was accepted within stale_timeout (since_s: start time)."""
+        last = self.last_receive if self.last_receive is not None else since_s
+        return now_s - last > self.config.stale_timeout
+
+    def samples(self, origin_ns):
+        """Return (t, v) arrays: buffered stamps in s relative to origin_ns, and values."""
+        t = (np.array(self._t, dtype=np.int64) - origin_ns) * 1e-9
+        return t, np.array(self._v)
+
+    def prune(self, t_ns):
+        """Drop samples older than the newest one at or before t_ns (kept for interpolation)."""
+        i = bisect_right(self._t, t_ns) - 1
+        if i > 0:
+            del self._t[:i]
+            del self._v[:i]
+
+
+@dataclass(frozen=True)
+class Resampled:
+    """One block of both inputs on the internal grid (steps n0 + 1 .. n0 + len)."""
+
+    n0: int                 # grid steps consumed before this block
+    stamp_end: int          # stamp of the last grid step (ns)
+    torque: np.ndarray      # (n,) N m
+    speed: np.ndarray       # (n,) rad/s
+    stale_torque: bool      # torque was held (stale) in this block
+    stale_speed: bool       # speed was held (stale) in this block
+
+
+class InputSync:
+    """
+    Validated torque and speed streams resampled onto the twin's internal grid.
+
+    ``push_torque``/``push_speed`` take single samples; ``available(now)`` says how many grid
+    steps both streams cover; ``take(n, now)`` returns them as a :class:`Resampled` block.
+    """
+
+    def __init__(self, config, torque_limits, speed_limits, start_s=0.0):
+        self.config = config
+        self.torque = StampedStream('torque', torque_limits, config)
+        self.speed = StampedStream('speed', speed_limits, config)
+        self.streams = (self.torque, self.speed)
+        self.events = dict.fromkeys(('skip', 'time_reset'), 0)
+        self.skipped_steps = 0
+        self.stale_steps = 0
+        self._start_s = start_s
+        step_ns = 1e9 / config.rate
+        self._step_ns = int(round(step_ns)) if abs(step_ns - round(step_ns)) < 1e-9 else None
+        self.reset(start_s)
+
+    def reset(self, now_s=None):
+        """Drop buffered samples and the time base (counters are kept)."""
+        for s in self.streams:
+            s.clear()
+        self.origin_ns = None
+        self.n_done = 0
+        if now_s is not None:
+            self._start_s = now_s
+
+    @property
+    def rate(self):
+        """Return the internal grid frequency in Hz."""
+        return self.config.rate
+
+    def push_torque(self, stamp_ns, value, receive_s, frame_id=None, clock_ns=None):
+        """Validate and buffer one torque sample (N m); return None or the rejection reason."""
+        return self.torque.push(stamp_ns, value, receive_s, frame_id, clock_ns)
+
+    def push_speed(self, stamp_ns, value, receive_s, frame_id=None, clock_ns=None):
+        """Validate and buffer one speed sample (rad/s); return None or the rejection reason."""
+        return self.speed.push(stamp_ns, value, receive_s, frame_id, clock_ns)
+
+    def stamp_of(self, n):
+        """Stamp (int ns) of grid step n (step 0 is the origin)."""
+        if self.origin_ns is None:
+            return None
+        if self._step_ns is not None:
+            return self.origin_ns + n * self._step_ns
+        return self.origin_ns + int(round(n * 1e9 / self.config.rate))
+
+    def stale(self, now_s):
+        """Return (torque_stale, speed_stale) at wall time now_s."""
+        return (self.torque.stale(now_s, self._start_s), self.speed.stale(now_s, self._start_s))
+
+    def _ensure_origin(self):
+        if self.origin_ns is None and all(s.first_stamp is not None for s in self.streams):
+            first = max(s.first_stamp for s in self.streams)
+            if self._step_ns is not None:
+                first = -(-first // self._step_ns) * self._step_ns
+            self.origin_ns = int(first)
+        return self.origin_ns is not None
+
+    def covered_steps(self, now_s):
+        """Return the grid index up to which every live stream has data (0 before the origin)."""
+        if not self._ensure_origin():
+            return 0
+        stale = self.stale(now_s)
+        live = [s.last_stamp for s, st in zip(self.streams, stale) if not st]
+        if not live:
+            return self.n_done
+        dt = min(live) - self.origin_ns
+        if self._step_ns is not None:
+            return dt // self._step_ns
+        return int(math.floor(dt * self.config.rate * 1e-9 + 1e-9))
+
+    def available(self, now_s):
+        """Return how many new grid steps can be taken at wall time now_s."""
+        return max(0, self.covered_steps(now_s) - self.n_done)
+
+    def lag(self):
+        """Return the newest input stamp minus the stamp of the last step taken (s), or 0."""
+        if self.origin_ns is None:
+            return 0.0
+        newest = max(s.last_stamp for s in self.streams if s.last_stamp is not None)
+        return max(0.0, (newest - self.stamp_of(self.n_done)) * 1e-9)
+
+    def take(self, n, now_s):
+        """Resample the next n grid steps (n <= available) of both streams."""
+        n = int(min(n, self.available(now_s)))
+        n0 = self.n_done
+        k = np.arange(n0 + 1, n0 + n + 1, dtype=np.float64) / self.config.rate
+        stale_t, stale_s = self.stale(now_s)
+        out = []
+        for s in self.streams:
+            ts, vs = s.samples(self.origin_ns)
+            if self.config.interpolation == 'linear':
+                out.append(np.interp(k, ts, vs))
+            else:
+                i = np.searchsorted(ts, k + 1e-12, side='right') - 1
+                out.append(vs[np.maximum(i, 0)])
+        self.n_done = n0 + n
+        end = self.stamp_of(self.n_done)
+        for s in self.streams:
+            s.prune(end)
+        if stale_t or stale_s:
+            self.stale_steps += n
+        return Resampled(n0, end, out[0], out[1], stale_t, stale_s)
+
+    def skip(self, n):
+        """Skip n grid steps without computing them (the caller counts the warning)."""
+        n = int(n)
+        if n <= 0:
+            return 0
+        self.n_done += n
+        end = self.stamp_of(self.n_done)
+        for s in self.streams:
+            s.prune(end)
+        self.events['skip'] += 1
+        self.skipped_steps += n
+        return n
+
+    def maybe_resync(self, now_s):
+        """Restart the time base when every stream has jumped backwards for stale_timeout s."""
+        since = [s.backwards_since for s in self.streams]
+        if all(b is not None for b in since) and \
+                now_s - max(since) >= self.config.stale_timeout:
+            self.reset()
+            self.events['time_reset'] += 1
+            return True
+        return False
+
+    def rejected(self):
+        """Return the rejection counts by reason summed over both streams."""
+        return {r: self.torque.counts[r] + self.speed.counts[r] for r in REJECT_REASONS}

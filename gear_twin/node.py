@@ -1,0 +1,1198 @@
+"""
+TwinNode: the ROS 2 node of gear_twin, a thin layer over :class:`gear_twin.twin.Twin`.
+
+Inputs (relative names, sensor-data QoS by default): ``torque`` (geometry_msgs/WrenchStamped,
+``wrench.torque.z``, N m) and ``speed`` (geometry_msgs/TwistStamped, ``twist.angular.z``, rad/s),
+or, with ``input_mode: joint_state``, ``joint_states`` (sensor_msgs/JointState: ``effort`` and
+``velocity`` of ``joint_name``). Samples are validated and resampled onto the twin's internal grid
+by :mod:`gear_twin.inputs`; the twin is advanced in whole output windows as soon as both inputs
+cover them, and every window is published at once, stamped with the header-stamp time base.
+
+Outputs per window (``output_rate`` Hz): ``mesh_force`` (geometry_msgs/WrenchStamped, dynamic mesh
+force at the window end in ``wrench.force.x``) and ``window`` (std_msgs/Float64MultiArray: a
+labelled quantity x statistic matrix, see :data:`QUANTITIES`, :data:`STATS`, preceded by
+``data_offset`` = 4 header elements: stamp sec, stamp nanosec, window length (s), flags, see
+:data:`FLAGS`). ``resonance`` (diagnostic_msgs/DiagnosticArray, on change) carries the resonance
+warnings; ``/diagnostics`` the node's health at ``diagnostics_period``.
+
+Messages are decoded from and encoded to CDR bytes directly (raw subscriptions, raw publishing):
+no Python message object per sample on the hot path, and the same bytes go to the bag recorder.
+"""
+
+from contextlib import ExitStack
+import json
+import math
+import os
+from pathlib import Path
+import re
+import struct
+import sys
+import time
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from gear_twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJECT_REASONS)
+from gear_twin.params import config_hash, ConfigError, load_gearset
+from gear_twin.resources import default_gearset_path
+from geometry_msgs.msg import TwistStamped, WrenchStamped
+import numpy as np
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+import rclpy
+from rclpy import _rclpy_pybind11 as _rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.exceptions import (InvalidHandle, InvalidParameterTypeException,
+                              InvalidParameterValueException,
+                              ParameterUninitializedException)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool, Trigger
+
+#: Rows of the ``window`` matrix: (name, unit).
+QUANTITIES = (
+    ('force_dynamic', 'N'), ('force_static', 'N'), ('dynamic_factor', '1'),
+    ('root_stress_pinion', 'Pa'), ('root_stress_wheel', 'Pa'), ('contact_stress', 'Pa'),
+    ('mesh_frequency', 'Hz'), ('deflection', 'm'), ('torque', 'N m'), ('speed', 'rad/s'),
+    ('damage_pinion', '1'), ('damage_wheel', '1'),
+    ('life_remaining_pinion', 's'), ('life_remaining_wheel', 's'))
+#: Columns of the ``window`` matrix: value at the window's last grid step, max, min, mean.
+STATS = ('instant', 'peak', 'min', 'mean')
+#: Header elements before the matrix (``layout.data_offset`` of them).
+HEADER = ('stamp_sec', 'stamp_nanosec', 'window_s', 'flags')
+#: Bits of the ``flags`` header element.
+FLAGS = {'torque_stale': 1, 'speed_stale': 2, 'skipped_before': 4, 'low_load': 8,
+         'contact_loss': 16}
+#: Remaining life above this (s, ~3e7 years) is published as this value (the core may say inf).
+LIFE_CLAMP = 1e15
+_SERIES = 10          # the first rows are per-sample series, the rest block scalars
+_ENCAPSULATION = b'\x00\x01\x00\x00'   # CDR little endian
+_HDR = struct.Struct('<iII')
+_NUMBER = re.compile(r'[-+]?\d+(\.\d*)?(e[-+]?\d+)?')
+_MAX_BATCH = 10000     # messages ingested per callback before the twin advances
+
+
+class StartupError(RuntimeError):
+    """Invalid configuration at startup: the message names the parameter or file and the fix."""
+
+
+# ---------------------------------------------------------------------------------------------
+# CDR (XCDR1, little endian) of the few message types on the hot path
+
+def _cdr_string(s, offset):
+    """Return CDR bytes of a string at offset (relative to the payload start, 4-aligned)."""
+    b = s.encode() + b'\x00'
+    out = struct.pack('<I', len(b)) + b
+    return out + b'\x00' * (-(offset + len(out)) % 4)
+
+
+def decode_stamped_z(data):
+    """
+    Return (stamp_ns, frame_id bytes, z) of a WrenchStamped torque.z or TwistStamped angular.z.
+
+    Both messages are a Header followed by two Vector3; the wanted value is the sixth double.
+    """
+    if data[1] != 1:   # big-endian or XCDR2 payload: let rclpy decode it
+        return None
+    sec, nsec, n = _HDR.unpack_from(data, 4)
+    end = 16 + n
+    frame = data[16:end - 1]
+    off = 4 + ((end - 4 + 7) & ~7)
+    return sec * 1000000000 + nsec, frame, struct.unpack_from('<d', data, off + 40)[0]
+
+
+class _WrenchEncoder:
+    """Encode WrenchStamped messages with only force.x set, for one fixed frame_id."""
+
+    def __init__(self, frame_id):
+        frame = _cdr_string(frame_id, 8)
+        pad = b'\x00' * (-(8 + len(frame)) % 8)
+        self._tail = frame + pad
+        self._fmt = struct.Struct('<iI')
+
+    def encode(self, stamp_ns, fx):
+        """Return the CDR bytes for one message."""
+        sec, nsec = divmod(int(stamp_ns), 1000000000)
+        return b''.join((_ENCAPSULATION, self._fmt.pack(sec, nsec), self._tail,
+                         struct.pack('<6d', fx, 0.0, 0.0, 0.0, 0.0, 0.0)))
+
+
+class _ArrayEncoder:
+    """Encode Float64MultiArray messages of a fixed labelled layout."""
+
+    def __init__(self):
+        labels = (('quantity=' + ','.join(f'{q}[{u}]' for q, u in QUANTITIES),
+                   len(QUANTITIES), len(QUANTITIES) * len(STATS)),
+                  ('stat=' + ','.join(STATS), len(STATS), len(STATS)))
+        body = struct.pack('<I', len(labels))
+        for label, size, stride in labels:
+            body += _cdr_string(label, len(body)) + struct.pack('<II', size, stride)
+        body += struct.pack('<I', len(HEADER))
+        self.length = len(HEADER) + len(QUANTITIES) * len(STATS)
+        body += struct.pack('<I', self.length)
+        body += b'\x00' * (-len(body) % 8)
+        self._prefix = _ENCAPSULATION + body
+
+    def encode(self, values):
+        """Return the CDR bytes for one message; values: float64 array of self.length."""
+        return self._prefix + values.tobytes()
+
+
+def _qos(name, depth):
+    """Return the QoSProfile for a profile name: sensor_data, reliable or system_default."""
+    if name == 'sensor_data':
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                          reliability=ReliabilityPolicy.BEST_EFFORT,
+                          durability=DurabilityPolicy.VOLATILE)
+    if name == 'reliable':
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.SYSTEM_DEFAULT,
+                      durability=DurabilityPolicy.SYSTEM_DEFAULT)
+
+
+QOS_NAMES = ('sensor_data', 'reliable', 'system_default')
+
+
+# ---------------------------------------------------------------------------------------------
+# Window statistics (pure numpy, also used by the tests' offline reference)
+
+def window_values(block, n_windows, life_clamp=LIFE_CLAMP):
+    """
+    Return (n_windows, len(QUANTITIES), len(STATS)) statistics of a TwinBlock of whole windows.
+
+    The series rows give the last sample, max, min and mean of each window; block scalars
+    (damage, remaining life, clamped to life_clamp) are repeated in every column and window.
+    """
+    series = np.stack([np.asarray(getattr(block, q), dtype=np.float64)
+                       for q, _ in QUANTITIES[:_SERIES]])
+    w = series.reshape(_SERIES, n_windows, -1)
+    out = np.empty((n_windows, len(QUANTITIES), len(STATS)))
+    out[:, :_SERIES, 0] = w[:, :, -1].T
+    out[:, :_SERIES, 1] = w.max(axis=2).T
+    out[:, :_SERIES, 2] = w.min(axis=2).T
+    out[:, :_SERIES, 3] = w.mean(axis=2).T
+    scalars = [float(getattr(block, q)) for q, _ in QUANTITIES[_SERIES:]]
+    scalars = [min(v, life_clamp) if v > 0 else v for v in scalars]
+    out[:, _SERIES:, :] = np.asarray(scalars)[None, :, None]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The twin core (gear_twin.twin.Twin; a dynamics-only adapter while twin.py is missing)
+
+class _DynamicsOnlyCore:
+    """Drive gear_twin.dynamics alone when gear_twin.twin is not available (no stress/fatigue)."""
+
+    name = 'dynamics-only (gear_twin.twin missing: no stress, fatigue or resonance)'
+
+    def __init__(self, gearset, basis=None):
+        from gear_twin import dynamics
+        self._dyn = dynamics
+        self._model = dynamics.build_model(gearset, basis)
+        self._state = dynamics.DynamicsState(self._model) \
+            if _accepts_model(dynamics.DynamicsState) else dynamics.DynamicsState()
+        self.rate = float(gearset.model.internal_rate)
+
+    @property
+    def t(self):
+        """Twin time (s)."""
+        return float(self._state.time)
+
+    def reset(self):
+        """Reset the dynamic state."""
+        self._state.reset()
+
+    def advance(self, torque, speed):
+        """Advance on the internal grid; return a TwinBlock-like namespace."""
+        from types import SimpleNamespace
+        b = self._dyn.advance(self._model, self._state, torque, speed)
+        zero = np.zeros_like(b.force_dynamic)
+        return SimpleNamespace(
+            t=b.t, torque=np.asarray(torque), speed=np.asarray(speed), mesh_phase=b.mesh_phase,
+            mesh_frequency=b.mesh_frequency, force_dynamic=b.force_dynamic,
+            force_static=b.force_static, dynamic_factor=b.dynamic_factor,
+            deflection=b.deflection, contact=b.contact, root_stress_pinion=zero,
+            root_stress_wheel=zero, contact_stress=zero, damage_pinion=0.0, damage_wheel=0.0,
+            life_remaining_pinion=math.inf, life_remaining_wheel=math.inf, warnings=())
+
+
+def _accepts_model(cls):
+    import inspect
+    try:
+        return len(inspect.signature(cls).parameters) >= 1
+    except (TypeError, ValueError):
+        return False
+
+
+def make_core(gearset, basis=None, band=0.10):
+    """Return the twin core: gear_twin.twin.Twin, or the dynamics-only adapter without it."""
+    try:
+        from gear_twin.twin import Twin
+    except ImportError:
+        return _DynamicsOnlyCore(gearset, basis)
+    return Twin(gearset, basis, band=band)
+
+
+def _core_name(core):
+    return getattr(core, 'name', None) if isinstance(core, _DynamicsOnlyCore) \
+        else type(core).__module__ + '.' + type(core).__name__
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameters: (name, default, description, range, read_only)
+
+def _fr(lo, hi):
+    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+
+
+def _ir(lo, hi):
+    return [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+
+
+PARAMETERS = (
+    ('gearset_config', '', 'gear-set YAML file (empty: the built-in paper gear set)', None,
+     True),
+    ('basis_file', '', 'modal basis .npz from gear_twin_precompute (empty: no FE basis,'
+     ' ISO 6336 nominal stress)', None, True),
+    ('input_mode', 'stamped', 'stamped: torque (WrenchStamped) + speed (TwistStamped);'
+     ' joint_state: joint_states (JointState effort + velocity of joint_name)', None, True),
+    ('joint_name', 'input_shaft', 'joint whose effort (N m) and velocity (rad/s) are the'
+     ' input-shaft torque and speed in joint_state mode', None, True),
+    ('input_qos', 'sensor_data', 'QoS of the inputs: sensor_data (best effort), reliable,'
+     ' system_default', None, True),
+    ('input_qos_depth', 100, 'history depth of the input subscriptions', _ir(1, 100000), True),
+    ('output_qos_depth', 100, 'history depth of the (reliable) output publishers',
+     _ir(1, 100000), True),
+    ('input_frame_id', '', 'required header.frame_id of the inputs (empty: any)', None, False),
+    ('output_frame_id', 'gear_mesh', 'header.frame_id of mesh_force (x along the line of'
+     ' action)', None, True),
+    ('interpolation', 'linear', 'resampling onto the internal grid: linear or hold', None,
+     True),
+    ('stale_timeout', 0.5, 'wall time (s) without accepted samples before an input is stale',
+     _fr(0.001, 3600.0), False),
+    ('max_future', 1.0, 'reject stamps more than this (s) ahead of the node clock (0: off)',
+     _fr(0.0, 1e6), False),
+    ('backward_jump', 1.0, 'stamps older than the newest by at least this (s) count as a'
+     ' clock jump (stamp_backwards), less as out of order', _fr(0.0, 1e6), False),
+    ('max_lag', 1.0, 'newest input minus twin time (s) beyond which the twin skips ahead',
+     _fr(0.001, 3600.0), False),
+    ('max_samples', 100000, 'bounded input buffer per stream (samples)', _ir(16, 100000000),
+     True),
+    ('output_rate', 1000.0, 'output windows per second (Hz); must divide the internal rate'
+     ' into whole grid steps within 1 %', _fr(0.1, 100000.0), False),
+    ('compute_block', 0.0, 'advance the twin in blocks of at least this much input (s, whole'
+     ' output windows; 0: every window as soon as both inputs cover it, lowest latency)',
+     _fr(0.0, 1.0), False),
+    ('warning_band', 0.10, 'resonance warning band: relative distance of a mesh harmonic'
+     ' from a natural frequency that raises a warning (-)', _fr(0.001, 0.5), False),
+    ('diagnostics_period', 1.0, 'period of /diagnostics (s)', _fr(0.05, 60.0), True),
+    ('record', False, 'record inputs and outputs to an MCAP bag (live on/off)', None, False),
+    ('record_dir', 'gear_twin_bag', 'bag directory (a suffix _N is added if it exists);'
+     ' used when recording starts', None, False),
+    ('record_split_seconds', 0.0, 'start a new bag file after this many seconds (0: never)',
+     _fr(0.0, 1e7), True),
+    ('rerun_path', '', 'write a rerun .rrd recording to this file (empty: off)', None, True),
+    ('rerun_address', '', 'also stream to a rerun viewer at host:port or'
+     ' rerun+http://host:port/proxy (empty: off; no viewer there: error in /diagnostics, the'
+     ' file goes on)', None, True),
+    ('rerun_mesh_hz', 25.0, 'rate of 3D mesh/von Mises updates in the rerun recording (Hz;'
+     ' 0: none)', _fr(0.0, 1000.0), True),
+    ('rerun_series_hz', 0.0, 'row rate of the rerun time series, keeping the min'
+     ' and max of each window (Hz; 0: every internal sample)', _fr(0.0, 1e6), True),
+)
+
+
+class TwinNode(Node):
+    """Digital twin of a spur-gear stage: torque and speed in, mesh force and stress out."""
+
+    def __init__(self, node_name='gear_twin', *, drain=True, **kwargs):
+        """
+        Create the twin node; kwargs go to rclpy.node.Node (context, namespace, cli_args...).
+
+        drain: in each input callback also take every message already queued behind it, then
+        advance once (batching for rclpy's wait-set executors). Pass False under the
+        experimental EventsExecutor, which dispatches one callback per message itself and
+        loses track of messages taken behind its back.
+        """
+        kwargs.setdefault('automatically_declare_parameters_from_overrides', False)
+        self._drain_queue = bool(drain)
+        super().__init__(node_name, **kwargs)
+        try:
+            self._setup()
+        except BaseException:
+            self._shutdown_outputs()
+            self.destroy_node()
+            raise
+
+    # --- setup --------------------------------------------------------------------------
+    def _setup(self):
+        self._recorder = None
+        self._viewer = None
+        self._record_error = None
+        self._record_path = ''
+        self._viewer_error = None
+        self._dropped_closed = 0
+        self._declare()
+        p = self._p
+        self._gearset, self._gearset_file = self._load_gearset(p['gearset_config'])
+        self._basis = self._load_basis(p['basis_file'])
+        self._hash = config_hash(self._gearset)
+        try:
+            self._core = make_core(self._gearset, self._basis, p['warning_band'])
+        except ImportError as exc:
+            raise StartupError(f'cannot build the twin core ({exc}): gear_twin.twin and'
+                               ' gear_twin.dynamics are missing or broken') from None
+        except (ConfigError, ValueError) as exc:
+            raise StartupError(f'cannot build the twin: {exc}') from None
+        self._rate = float(self._gearset.model.internal_rate)
+        try:
+            self._window = self._window_steps(p['output_rate'])
+        except ValueError as exc:
+            raise StartupError(f'parameter {exc}') from None
+        for name in ('input_mode', 'interpolation', 'input_qos'):
+            self._check_choice(name)
+        self._sync = InputSync(self._input_config(), *limits_from_gearset(self._gearset),
+                               start_s=time.monotonic())
+        self._rated_static = self._gearset.rating.torque / self._rated_base_radius()
+        self._stats_reset()
+        self._array = _ArrayEncoder()
+        self._wrench = _WrenchEncoder(p['output_frame_id'])
+        self._out_buf = np.zeros(self._array.length)
+        self._frame_bytes = p['input_frame_id'].encode()
+        self._use_sim_time = bool(self.get_parameter('use_sim_time').value)
+        self._min_block = self._block_steps(p['compute_block'])
+        self._max_steps = max(self._window, self._min_block, int(0.05 * self._rate))
+        self._last_warnings = ()
+        self._last_keys = ()
+        self._last_resonance_ns = 0
+        self._skipped_pending = False
+
+        out_qos = _qos('reliable', p['output_qos_depth'])
+        self._out_qos = out_qos
+        self._pub_force = self.create_publisher(WrenchStamped, 'mesh_force', out_qos)
+        self._pub_window = self.create_publisher(Float64MultiArray, 'window', out_qos)
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._latched_qos = latched
+        self._pub_resonance = self.create_publisher(DiagnosticArray, 'resonance', latched)
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+
+        in_qos = _qos(p['input_qos'], p['input_qos_depth'])
+        self._in_qos = in_qos
+        if p['input_mode'] == 'stamped':
+            self._subs = [
+                self.create_subscription(WrenchStamped, 'torque', self._on_torque, in_qos,
+                                         raw=True),
+                self.create_subscription(TwistStamped, 'speed', self._on_speed, in_qos,
+                                         raw=True)]
+            self._inputs = (('torque', 'geometry_msgs/msg/WrenchStamped'),
+                            ('speed', 'geometry_msgs/msg/TwistStamped'))
+        else:
+            self._subs = [self.create_subscription(JointState, 'joint_states',
+                                                   self._on_joint_state, in_qos, raw=True)]
+            self._inputs = (('joint_states', 'sensor_msgs/msg/JointState'),)
+        self.input_subscriptions = tuple(self._subs)
+        self._topic_names = {n: self.resolve_topic_name(n) for n in
+                             ('mesh_force', 'window', 'resonance', 'torque', 'speed',
+                              'joint_states')}
+
+        self.create_service(Trigger, 'reset', self._srv_reset)
+        self.create_service(Trigger, 'clear_counters', self._srv_clear)
+        self.create_service(Trigger, 'get_status', self._srv_status)
+        self.create_service(SetBool, 'set_recording', self._srv_record)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._diag_timer = self.create_timer(p['diagnostics_period'], self._publish_diagnostics)
+        self._house_timer = self.create_timer(0.1, self._housekeeping)
+        self._apply_warning_band(p['warning_band'])
+        if p['record']:
+            err = self._start_recording()
+            if err:
+                self.get_logger().error(err)
+        if p['rerun_path'] or p['rerun_address']:
+            self._start_viewer(p['rerun_path'], p['rerun_address'], p['rerun_mesh_hz'],
+                               p['rerun_series_hz'])
+        self.get_logger().info(
+            f'twin {self._gearset.name} ({self._hash}) at {self._rate:g} Hz internal,'
+            f' {self._rate / self._window:g} Hz output, core {_core_name(self._core)}, basis'
+            f' {self._basis_file or "none"}, inputs {p["input_mode"]} ({p["input_qos"]})')
+
+    def _declare(self):
+        self._p = {}
+        self._read_only = set()
+        for name, default, text, rng, ro in PARAMETERS:
+            d = ParameterDescriptor(description=text, read_only=ro)
+            if rng is not None:
+                if isinstance(default, float):
+                    d.floating_point_range = rng
+                else:
+                    d.integer_range = rng
+            if isinstance(default, float):
+                d.dynamic_typing = True   # accept `-p output_rate:=500` (an integer) as well
+            kind = 'a number' if isinstance(default, float) else type(default).__name__
+            expected = (f'expected {kind}'
+                        + (f' in [{rng[0].from_value:g}, {rng[0].to_value:g}]' if rng else '')
+                        + f' ({text})')
+            try:
+                value = self.declare_parameter(name, default, d).value
+                if isinstance(default, float):
+                    value = _number(name, value, rng)
+            except (InvalidParameterValueException, InvalidParameterTypeException,
+                    ParameterUninitializedException, ValueError) as exc:
+                raise StartupError(f'parameter {name}: {_first_line(exc)}; {expected}') from None
+            self._p[name] = value
+            if ro:
+                self._read_only.add(name)
+
+    def _check_choice(self, name):
+        choices = {'input_mode': ('stamped', 'joint_state'), 'interpolation': ('linear', 'hold'),
+                   'input_qos': QOS_NAMES}[name]
+        if self._p[name] not in choices:
+            raise StartupError(f'parameter {name} = {self._p[name]!r}: allowed'
+                               f' {", ".join(choices)}')
+
+    def _load_gearset(self, path):
+        file = Path(path) if path else default_gearset_path()
+        try:
+            return load_gearset(file), str(file)
+        except ConfigError as exc:
+            raise StartupError(f'parameter gearset_config: {exc}; fix the file or point'
+                               ' gearset_config at a valid gear-set YAML') from None
+
+    def _load_basis(self, path):
+        self._basis_file = path
+        if not path:
+            return None
+        try:
+            from gear_twin.basis import BasisError, load_basis
+        except ImportError as exc:
+            raise StartupError(f'parameter basis_file = {path}: cannot import gear_twin.basis'
+                               f' ({exc})') from None
+        fix = (f'rebuild it: gear_twin_precompute --config {self._gearset_file} --out {path}')
+        if not os.path.isfile(path):
+            raise StartupError(f'parameter basis_file = {path}: no such file; {fix}')
+        try:
+            return load_basis(path, self._gearset, config=self._gearset_file)
+        except BasisError as exc:
+            text = str(exc)
+            raise StartupError(text if 'gear_twin_precompute' in text
+                               else f'{text}; {fix}') from None
+        except Exception as exc:   # noqa: B902 -- any failure of an untrusted file
+            raise StartupError(f'parameter basis_file = {path}: unreadable ({exc}); {fix}') \
+                from None
+
+    def _rated_base_radius(self):
+        from gear_twin.geometry import pair_geometry
+        return pair_geometry(self._gearset).pinion.base_radius
+
+    def _input_config(self):
+        p = self._p
+        return InputConfig(
+            rate=self._rate, interpolation=p['interpolation'], stale_timeout=p['stale_timeout'],
+            max_future=p['max_future'], backward_jump=p['backward_jump'],
+            max_gap=max(p['stale_timeout'], 1e-3), max_samples=p['max_samples'],
+            frame_id=p['input_frame_id'])
+
+    def _window_steps(self, output_rate):
+        steps = self._rate / float(output_rate)
+        n = max(1, int(round(steps)))
+        if abs(n - steps) > 0.01 * steps:
+            lo, hi = max(1, int(math.floor(steps))), int(math.ceil(steps))
+            raise ValueError(
+                f'output_rate = {output_rate:g} Hz does not divide the internal rate'
+                f' {self._rate:g} Hz into whole steps within 1 %; nearest'
+                f' {self._rate / hi:g} or {self._rate / lo:g} Hz')
+        return n
+
+    def _block_steps(self, seconds):
+        m = self._window
+        return max(m, int(math.ceil(seconds * self._rate / m - 1e-9)) * m)
+
+    def _stats_reset(self):
+        now = time.monotonic()
+        self._stat_t0 = now
+        self._stat_compute = 0.0
+        self._stat_core = 0.0
+        self._stat_steps = 0
+        self._stat_accepted = [0, 0]
+        self._stat_rejected = 0
+        self._windows_out = 0
+        self._core_errors = 0
+        self._core_error = ''
+        self._lag_warnings = 0
+
+    # --- inputs -------------------------------------------------------------------------
+    def _clock_ns(self):
+        return self.get_clock().now().nanoseconds if self._use_sim_time else time.time_ns()
+
+    def _on_torque(self, data):
+        self._drain(data, self._subs[0], self._sync.torque, 'torque', WrenchStamped)
+
+    def _on_speed(self, data):
+        self._drain(data, self._subs[1], self._sync.speed, 'speed', TwistStamped)
+
+    def _on_joint_state(self, data):
+        self._drain(data, self._subs[0], None, 'joint_states', JointState)
+
+    def _drain(self, data, sub, stream, topic, msg_type):
+        """Ingest this message and every one already queued behind it, then advance once."""
+        t0 = time.perf_counter()
+        now = time.monotonic()
+        clock = self._clock_ns()
+        handle = sub.handle
+        ingest = self._ingest_joint_state if stream is None else self._ingest_stamped
+        for _ in range(_MAX_BATCH if self._drain_queue else 1):
+            if self._recorder is not None:
+                self._record(topic, data)
+            ingest(data, stream, msg_type, now, clock)
+            if not self._drain_queue:
+                break
+            with handle:
+                taken = handle.take_message(msg_type, True)
+            if taken is None:
+                break
+            data = taken[0]
+        self._process(now)
+        self._stat_compute += time.perf_counter() - t0
+
+    def _ingest_stamped(self, data, stream, msg_type, now, clock):
+        try:
+            d = decode_stamped_z(data)
+            if d is None:
+                m = deserialize_message(data, msg_type)
+                v = m.wrench.torque.z if msg_type is WrenchStamped else m.twist.angular.z
+                d = (m.header.stamp.sec * 1000000000 + m.header.stamp.nanosec,
+                     m.header.frame_id.encode(), v)
+        except (struct.error, IndexError, ValueError, TypeError):
+            stream.reject('malformed')
+            return
+        frame = None
+        if self._frame_bytes:
+            frame = self._p['input_frame_id'] if d[1] == self._frame_bytes else d[1].decode(
+                errors='replace')
+        stream.push(d[0], d[2], now, frame, clock)
+
+    def _ingest_joint_state(self, data, stream, msg_type, now, clock):
+        sync = self._sync
+        try:
+            m = deserialize_message(data, JointState)
+        except Exception:   # noqa: B902 -- undecodable bytes from the wire
+            sync.torque.reject('malformed')
+            sync.speed.reject('malformed')
+            return
+        stamp = m.header.stamp.sec * 1000000000 + m.header.stamp.nanosec
+        frame = m.header.frame_id if self._frame_bytes else None
+        try:
+            i = list(m.name).index(self._p['joint_name'])
+        except ValueError:
+            i = None
+        if i is not None and i < len(m.effort):
+            sync.torque.push(stamp, float(m.effort[i]), now, frame, clock)
+        else:
+            sync.torque.reject('missing_field')
+        if i is not None and i < len(m.velocity):
+            sync.speed.push(stamp, float(m.velocity[i]), now, frame, clock)
+        else:
+            sync.speed.reject('missing_field')
+
+    # --- the twin -----------------------------------------------------------------------
+    def _process(self, now, flush=False):
+        """
+        Advance the twin over every whole window both inputs cover and publish them.
+
+        Waits for compute_block worth of input unless flush (the 10 Hz housekeeping timer
+        flushes what is left when the input pauses).
+        """
+        sync = self._sync
+        m = self._window
+        avail = sync.available(now)
+        if avail < m or (avail < self._min_block and not flush):
+            return
+        lag = sync.lag()
+        if lag > self._p['max_lag'] and avail > 2 * m:
+            skip = ((avail - m) // m) * m
+            sync.skip(skip)
+            self._skipped_pending = True
+            self._lag_warnings += 1
+            self.get_logger().warning(
+                f'twin {lag:.3f} s behind the newest input (max_lag {self._p["max_lag"]:g} s):'
+                f' skipped {skip / self._rate:.3f} s of input', throttle_duration_sec=1.0)
+            avail = sync.available(now)
+        budget = self._max_steps
+        while avail >= m and budget >= m:
+            n = min(avail, budget) // m * m
+            self._advance(sync.take(n, now), n // m)
+            budget -= n
+            avail = sync.available(now)
+
+    def _advance(self, res, n_windows):
+        self._stat_steps += len(res.torque)
+        try:
+            t0 = time.perf_counter()
+            block = self._core.advance(res.torque, res.speed)
+            self._stat_core += time.perf_counter() - t0
+            vals = window_values(block, n_windows)
+            ok = bool(np.isfinite(vals).all())
+            problem = 'non-finite values'
+        except Exception as exc:   # noqa: B902 -- a core failure must not stop the node
+            ok, problem = False, f'{type(exc).__name__}: {exc}'
+        if not ok:
+            self._core_errors += 1
+            self._core_error = problem
+            self.get_logger().error(f'twin core failed ({problem}): state reset, window(s)'
+                                    ' not published', throttle_duration_sec=1.0)
+            self._core.reset()
+            return
+        m = self._window
+        flags = 0
+        if res.stale_torque:
+            flags |= FLAGS['torque_stale']
+        if res.stale_speed:
+            flags |= FLAGS['speed_stale']
+        low_load = getattr(block, 'low_load', None)
+        if low_load is None:
+            low_load = np.abs(np.asarray(block.force_static)) < 0.01 * self._rated_static
+        low = np.asarray(low_load).reshape(n_windows, m).any(axis=1)
+        contact = np.asarray(block.contact).reshape(n_windows, m)
+        loss = (contact != 1).any(axis=1)
+        buf = self._out_buf
+        buf[2] = m / self._rate
+        for w in range(n_windows):
+            stamp = self._sync.stamp_of(res.n0 + (w + 1) * m)
+            f = flags | (FLAGS['low_load'] if low[w] else 0) | \
+                (FLAGS['contact_loss'] if loss[w] else 0)
+            if self._skipped_pending:
+                f |= FLAGS['skipped_before']
+                self._skipped_pending = False
+            sec, nsec = divmod(stamp, 1000000000)
+            buf[0] = sec
+            buf[1] = nsec
+            buf[3] = f
+            buf[4:] = vals[w].ravel()
+            b_force = self._wrench.encode(stamp, vals[w, 0, 0])
+            b_window = self._array.encode(buf)
+            self._pub_force.publish(b_force)
+            self._pub_window.publish(b_window)
+            if self._recorder is not None:
+                self._record('mesh_force', b_force)
+                self._record('window', b_window)
+        self._windows_out += n_windows
+        if self._viewer is not None:
+            try:
+                self._viewer.log_block(block, stamp_end_ns=int(stamp))
+            except Exception as exc:   # noqa: B902 -- the viewer must never stop the twin
+                self._viewer_error = f'rerun logging failed: {exc}'
+                self._viewer = None
+        warnings = tuple(getattr(self._core, 'active_warnings', None)
+                         or getattr(block, 'warnings', ()) or ())
+        if warnings != self._last_warnings:
+            # The texts carry live numbers (rpm, %): republish a changed text at most once a
+            # second, a new or cleared condition at once.
+            keys = tuple(_NUMBER.sub('#', w) for w in warnings)
+            if keys != self._last_keys or res.stamp_end - self._last_resonance_ns >= 1e9:
+                self._publish_resonance(warnings, res.stamp_end, keys != self._last_keys)
+                self._last_keys = keys
+
+    def _publish_resonance(self, warnings, stamp_ns, changed=True):
+        self._last_warnings = warnings
+        self._last_resonance_ns = stamp_ns
+        msg = DiagnosticArray()
+        msg.header.stamp = _time_msg(stamp_ns)
+        name = self.get_fully_qualified_name() + ': resonance'
+        if warnings:
+            for w in warnings:
+                msg.status.append(DiagnosticStatus(level=DiagnosticStatus.WARN, name=name,
+                                                   message=str(w),
+                                                   hardware_id=self._gearset.name))
+                if changed:
+                    self.get_logger().warning(str(w))
+                if changed and self._viewer is not None:
+                    try:
+                        self._viewer.log_warning(stamp_ns * 1e-9, str(w))
+                    except Exception:   # noqa: B902
+                        pass
+        else:
+            msg.status.append(DiagnosticStatus(level=DiagnosticStatus.OK, name=name,
+                                               message='no resonance warning',
+                                               hardware_id=self._gearset.name))
+        self._pub_resonance.publish(msg)
+        if self._recorder is not None:
+            self._record('resonance', serialize_message(msg))
+
+    def _apply_warning_band(self, band):
+        checker = getattr(self._core, 'resonance', None)
+        if checker is not None and hasattr(checker, 'band'):
+            checker.band = float(band)
+
+    def _housekeeping(self):
+        t0 = time.perf_counter()
+        now = time.monotonic()
+        if self._sync.maybe_resync(now):
+            self.get_logger().warning('input stamps jumped backwards on every stream: time'
+                                      ' base restarted (twin state kept)')
+        last = max((st.last_receive or 0.0) for st in self._sync.streams)
+        self._process(now, flush=now - last >= self._p['compute_block'])
+        self._stat_compute += time.perf_counter() - t0
+
+    # --- recording and viewing ----------------------------------------------------------
+    def _start_recording(self):
+        """Start the bag recorder; return None or the error text."""
+        if self._recorder is not None:
+            return None
+        try:
+            from gear_twin.bag import BagRecorder
+        except Exception as exc:   # noqa: B902 -- report any import failure in diagnostics
+            self._record_error = f'gear_twin.bag unavailable ({exc})'
+            return self._record_error
+        base = self._p['record_dir'] or 'gear_twin_bag'
+        path, k = Path(base), 1
+        while path.exists():
+            k += 1
+            path = Path(f'{base}_{k}')
+        split = self._p['record_split_seconds'] or None
+        try:
+            rec = BagRecorder(str(path), split_seconds=split)
+            for name, type_name in self._inputs:
+                rec.add_topic(self._topic_names[name], type_name, self._in_qos)
+            for name, type_name in (('mesh_force', 'geometry_msgs/msg/WrenchStamped'),
+                                    ('window', 'std_msgs/msg/Float64MultiArray')):
+                rec.add_topic(self._topic_names[name], type_name, self._out_qos)
+            rec.add_topic(self._topic_names['resonance'], 'diagnostic_msgs/msg/DiagnosticArray',
+                          self._latched_qos)
+        except Exception as exc:   # noqa: B902
+            self._record_error = f'cannot start recording to {path}: {exc}'
+            return self._record_error
+        self._recorder = rec
+        self._record_path = str(path)
+        self._record_error = None
+        self.get_logger().info(f'recording to {path}')
+        return None
+
+    def _record(self, name, data):
+        try:
+            self._recorder.write(self._topic_names[name], data, time.time_ns())
+        except Exception as exc:   # noqa: B902 -- recording must never stop the twin
+            self._record_error = f'recording failed: {exc}'
+            self._stop_recording()
+
+    def _stop_recording(self):
+        rec, self._recorder = self._recorder, None
+        if rec is not None:
+            self._dropped_closed = int(getattr(rec, 'dropped', 0) or 0)
+            try:
+                rec.close()
+            except Exception as exc:   # noqa: B902
+                self._record_error = f'closing the bag failed: {exc}'
+
+    def _start_viewer(self, path, address='', mesh_hz=25.0, series_hz=0.0):
+        try:
+            from gear_twin.viewer import RerunLogger
+            self._viewer = RerunLogger(basis=self._basis, path=path or None,
+                                       address=address or None, max_mesh_hz=mesh_hz,
+                                       gearset=self._gearset, max_series_hz=series_hz or None)
+        except Exception as exc:   # noqa: B902 -- report in diagnostics, keep running
+            self._viewer_error = f'rerun viewer unavailable ({exc})'
+            self.get_logger().error(self._viewer_error)
+            return
+        if self._viewer.error:
+            self.get_logger().error(f'rerun: {self._viewer.error}')
+
+    def _viewer_status(self):
+        """Return the viewer's error text for /diagnostics (ours, else the logger's own)."""
+        if self._viewer_error:
+            return self._viewer_error
+        v = self._viewer
+        return getattr(v, 'error', None) if v is not None else None
+
+    def _shutdown_outputs(self):
+        if getattr(self, '_recorder', None) is not None:
+            self._stop_recording()
+        if getattr(self, '_viewer', None) is not None:
+            try:
+                self._viewer.close()
+            except Exception:   # noqa: B902
+                pass
+            self._viewer = None
+
+    def destroy_node(self):
+        """Close the bag and the rerun recording, then destroy the node."""
+        self.input_subscriptions = ()
+        self._shutdown_outputs()
+        return super().destroy_node()
+
+    # --- parameters ---------------------------------------------------------------------
+    def _on_set_parameters(self, params):
+        new = {}
+        for prm in params:
+            if prm.name not in self._p:
+                continue
+            if prm.name in self._read_only:
+                return SetParametersResult(successful=False,
+                                           reason=f'{prm.name} is read-only: restart the node')
+            value = prm.value
+            if isinstance(self._p[prm.name], float):
+                rng = next(r for n, _, _, r, _ in PARAMETERS if n == prm.name)
+                try:
+                    value = _number(prm.name, value, rng)
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+            if type(value) is not type(self._p[prm.name]):
+                return SetParametersResult(
+                    successful=False, reason=f'{prm.name} must be {type(self._p[prm.name])}')
+            new[prm.name] = value
+        if 'output_rate' in new:
+            try:
+                self._window_steps(new['output_rate'])
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        if new.get('record') is True and self._recorder is None:
+            if 'record_dir' in new:
+                self._p['record_dir'] = new['record_dir']
+            err = self._start_recording()
+            if err:
+                return SetParametersResult(successful=False, reason=err)
+        self._p.update(new)
+        if 'output_rate' in new:
+            self._window = self._window_steps(new['output_rate'])
+        if set(new) & {'output_rate', 'compute_block'}:
+            self._min_block = self._block_steps(self._p['compute_block'])
+            self._max_steps = max(self._window, self._min_block, int(0.05 * self._rate))
+        if new.get('record') is False:
+            self._stop_recording()
+        if 'warning_band' in new:
+            self._apply_warning_band(new['warning_band'])
+        if set(new) & {'stale_timeout', 'max_future', 'backward_jump', 'input_frame_id'}:
+            cfg = self._input_config()
+            self._frame_bytes = cfg.frame_id.encode()
+            self._sync.config = cfg
+            for s in self._sync.streams:
+                s.config = cfg
+        return SetParametersResult(successful=True)
+
+    # --- services -----------------------------------------------------------------------
+    def _srv_reset(self, request, response):
+        self._core.reset()
+        self._sync.reset(time.monotonic())
+        self._last_warnings = ()
+        self._last_keys = ()
+        response.success = True
+        response.message = 'twin state, fatigue damage and input time base reset'
+        self.get_logger().info(response.message)
+        return response
+
+    def _srv_clear(self, request, response):
+        for s in self._sync.streams:
+            s.counts = dict.fromkeys(REJECT_REASONS, 0)
+            s.events = dict.fromkeys(s.events, 0)
+        self._sync.events = dict.fromkeys(self._sync.events, 0)
+        self._sync.skipped_steps = 0
+        self._stats_reset()
+        response.success = True
+        response.message = 'rejection and event counters cleared'
+        return response
+
+    def _srv_status(self, request, response):
+        response.success = True
+        response.message = json.dumps(self.status(), sort_keys=True)
+        return response
+
+    def _srv_record(self, request, response):
+        from rclpy.parameter import Parameter
+        res = self.set_parameters([Parameter('record', Parameter.Type.BOOL, request.data)])[0]
+        response.success = res.successful
+        response.message = (('recording to ' + self._record_path) if request.data else
+                            'recording stopped') if res.successful else res.reason
+        return response
+
+    # --- diagnostics --------------------------------------------------------------------
+    def status(self):
+        """Return a plain dict of the node's state (also the get_status service's JSON)."""
+        sync = self._sync
+        now = time.monotonic()
+        stale = sync.stale(now)
+        span = max(now - self._stat_t0, 1e-9)
+        return {
+            'twin_time_s': sync.n_done / self._rate,
+            'stamp_ns': sync.stamp_of(sync.n_done),
+            'lag_s': sync.lag(),
+            'stale': {'torque': stale[0], 'speed': stale[1]},
+            'accepted': {'torque': sync.torque.accepted, 'speed': sync.speed.accepted},
+            'rejected': {s.name: {r: c for r, c in s.counts.items() if c}
+                         for s in sync.streams},
+            'events': dict(sync.torque.events, **{'speed_' + k: v for k, v in
+                                                  sync.speed.events.items()},
+                           **sync.events),
+            'skipped_s': sync.skipped_steps / self._rate,
+            'windows_published': self._windows_out,
+            'compute_s_per_s': self._stat_compute / span,
+            'core_s_per_s': self._stat_core / span,
+            'real_time_factor': self._stat_steps / self._rate / span,
+            'internal_rate_hz': self._rate,
+            'output_rate_hz': self._rate / self._window,
+            'core': _core_name(self._core),
+            'basis_file': self._basis_file,
+            'config_hash': self._hash,
+            'gearset': self._gearset.name,
+            'recording': self._record_path if self._recorder is not None else '',
+            'record_error': self._record_error or '',
+            'viewer_error': self._viewer_status() or '',
+            'record_dropped': int(getattr(self._recorder, 'dropped', 0) or 0)
+            if self._recorder is not None else self._dropped_closed,
+        }
+
+    def _publish_diagnostics(self):
+        sync = self._sync
+        now = time.monotonic()
+        span = max(now - self._stat_t0, 1e-9)
+        stale = sync.stale(now)
+        acc = [sync.torque.accepted, sync.speed.accepted]
+        rates = [(a - b) / span for a, b in zip(acc, self._stat_accepted)]
+        rejected = sync.rejected()
+        n_rej = sum(rejected.values())
+        lag = sync.lag()
+        rtf = self._stat_steps / self._rate / span
+        name = self.get_fully_qualified_name()
+        hw = self._gearset.name
+
+        level, msgs = DiagnosticStatus.OK, []
+        if stale[0] or stale[1]:
+            level = DiagnosticStatus.WARN
+            msgs.append('stale: ' + ', '.join(n for n, s in zip(('torque', 'speed'), stale)
+                                              if s) + ' (outputs flagged)')
+        if n_rej > self._stat_rejected:
+            level = DiagnosticStatus.WARN
+            msgs.append(f'{n_rej - self._stat_rejected} input(s) rejected')
+        inputs = DiagnosticStatus(level=level, name=f'{name}: inputs', hardware_id=hw,
+                                  message='; '.join(msgs) or 'ok')
+        kv = [('torque_rate_hz', rates[0]), ('speed_rate_hz', rates[1]),
+              ('torque_stale', stale[0]), ('speed_stale', stale[1]),
+              ('torque_accepted', acc[0]), ('speed_accepted', acc[1])]
+        kv += [(f'rejected_{r}', c) for r, c in rejected.items()]
+        kv += [('event_' + k, sync.torque.events[k] + sync.speed.events[k])
+               for k in sync.torque.events]
+        kv += [('event_time_reset', sync.events['time_reset'])]
+        inputs.values = [KeyValue(key=k, value=_fmt(v)) for k, v in kv]
+
+        level, msgs = DiagnosticStatus.OK, []
+        if lag > 0.5 * self._p['max_lag']:
+            level = DiagnosticStatus.WARN
+            msgs.append(f'lag {lag:.3f} s')
+        if self._lag_warnings:
+            level = DiagnosticStatus.WARN
+            msgs.append(f'skipped {sync.skipped_steps / self._rate:.3f} s of input in'
+                        f' {sync.events["skip"]} skip(s)')
+        if self._core_errors:
+            level = DiagnosticStatus.ERROR
+            msgs.append(f'{self._core_errors} failed core block(s), last: {self._core_error}')
+        if isinstance(self._core, _DynamicsOnlyCore):
+            level = max(level, DiagnosticStatus.WARN)
+            msgs.append(self._core.name)
+        twin = DiagnosticStatus(level=level, name=f'{name}: twin', hardware_id=hw,
+                                message='; '.join(msgs) or 'ok')
+        twin.values = [KeyValue(key=k, value=_fmt(v)) for k, v in (
+            ('lag_s', lag), ('real_time_factor', rtf),
+            ('compute_s_per_s', self._stat_compute / span),
+            ('core_s_per_s', self._stat_core / span),
+            ('twin_time_s', sync.n_done / self._rate),
+            ('windows_published', self._windows_out),
+            ('skips', sync.events['skip']), ('skipped_s', sync.skipped_steps / self._rate),
+            ('internal_rate_hz', self._rate), ('output_rate_hz', self._rate / self._window),
+            ('core', _core_name(self._core)), ('basis_file', self._basis_file or 'none'),
+            ('gearset_config', self._gearset_file), ('config_hash', self._hash))]
+
+        if self._recorder is not None:
+            # The recorder's error returns to None after a successful retry (new split file).
+            rec_err = self._recorder.error
+            self._record_error = f'bag: {rec_err}' if rec_err else None
+        viewer_err = self._viewer_status()
+        err = self._record_error or viewer_err
+        rec = DiagnosticStatus(
+            level=DiagnosticStatus.ERROR if err else DiagnosticStatus.OK,
+            name=f'{name}: recording', hardware_id=hw,
+            message=err or ('recording' if self._recorder is not None else 'not recording'))
+        rec.values = [KeyValue(key='record', value=_fmt(self._recorder is not None)),
+                      KeyValue(key='bag', value=self._record_path
+                               if self._recorder is not None else ''),
+                      KeyValue(key='bag_dropped', value=_fmt(
+                          int(getattr(self._recorder, 'dropped', 0) or 0)
+                          if self._recorder is not None else self._dropped_closed)),
+                      KeyValue(key='bag_error', value=self._record_error or ''),
+                      KeyValue(key='rerun_path', value=self._p['rerun_path']),
+                      KeyValue(key='rerun_address', value=self._p['rerun_address']),
+                      KeyValue(key='rerun_error', value=viewer_err or '')]
+        msg = DiagnosticArray(status=[inputs, twin, rec])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(msg)
+        self._stat_t0 = now
+        self._stat_compute = 0.0
+        self._stat_core = 0.0
+        self._stat_steps = 0
+        self._stat_accepted = acc
+        self._stat_rejected = n_rej
+
+
+# ---------------------------------------------------------------------------------------------
+# Executor with a fast path for the input subscriptions
+
+class TwinExecutor(SingleThreadedExecutor):
+    """
+    SingleThreadedExecutor that waits on the TwinNodes' input subscriptions directly.
+
+    rclpy's executor rebuilds its wait set from every entity of every node and dispatches one
+    callback per spin in Python: about 0.2 ms of CPU per input message here, more than the
+    twin itself and growing with the number of nodes (12 services, 2 timers... per twin). This
+    executor keeps a wait set of only the input subscriptions of its TwinNodes and hands what
+    arrives straight to their callbacks; everything else (timers, services, parameter
+    services, other nodes' subscriptions) runs through the normal executor at least every
+    general_period seconds and whenever the inputs are quiet, so services and timers are late
+    by at most general_period. Use it like SingleThreadedExecutor (spin, spin_once, add_node).
+    """
+
+    def __init__(self, *, context=None, general_period=0.005):
+        """Create the executor; general_period (s) bounds the delay of non-input callbacks."""
+        super().__init__(context=context)
+        self.general_period = float(general_period)
+        self._next_general = 0.0
+        self._fast_key = None
+        self._fast_subs = ()
+        self._wait_set = None
+
+    def _inputs(self):
+        subs = []
+        for node in self.get_nodes():
+            subs.extend(getattr(node, 'input_subscriptions', ()))
+        key = tuple(id(s) for s in subs)
+        if key != self._fast_key:
+            self._fast_key, self._fast_subs, self._wait_set = key, tuple(subs), None
+        return self._fast_subs
+
+    def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False):
+        now = time.monotonic()
+        subs = self._inputs() if not self._is_shutdown else ()
+        if not subs or now >= self._next_general:
+            self._next_general = now + self.general_period
+            super()._spin_once_impl(0.0 if subs else timeout_sec, wait_condition)
+            return
+        if wait_condition():
+            return
+        limit = getattr(timeout_sec, 'timeout', timeout_sec)
+        wait = self._next_general - now
+        if limit is not None and limit >= 0.0:
+            wait = min(wait, limit)
+        try:
+            self._fast_wait(subs, max(wait, 0.0))
+        except InvalidHandle:                 # a node was destroyed under us: rebuild
+            self._fast_key = None
+
+    def _fast_wait(self, subs, wait):
+        with ExitStack() as stack:
+            for sub in subs:
+                stack.enter_context(sub.handle)
+            stack.enter_context(self._context.handle)
+            ws = self._wait_set
+            if ws is None:
+                ws = self._wait_set = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0,
+                                                     self._context.handle)
+            ws.clear_entities()
+            for sub in subs:
+                ws.add_subscription(sub.handle)
+            ws.wait(int(wait * 1e9))
+            ready = ws.get_ready_entities('subscription')
+        if not ready:
+            return
+        for sub in subs:
+            if sub.handle.pointer in ready:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is not None:
+                    sub.callback(taken[0])
+
+
+def _number(name, value, rng):
+    """Return value as float if it is a number within the range rng, else raise ValueError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            not math.isfinite(value):
+        raise ValueError(f'{name} = {value!r}: must be a number')
+    if rng and not rng[0].from_value <= value <= rng[0].to_value:
+        raise ValueError(f'{name} = {value!r}: allowed range [{rng[0].from_value:g},'
+                         f' {rng[0].to_value:g}]')
+    return float(value)
+
+
+def _fmt(v):
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, float):
+        return f'{v:.6g}'
+    return str(v)
+
+
+def _time_msg(stamp_ns):
+    sec, nsec = divmod(int(stamp_ns), 1000000000)
+    return TimeMsg(sec=sec, nanosec=nsec)
+
+
+def _first_line(exc):
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+def main(args=None):
+    """
+    Run one TwinNode: ``gear_twin_node [--executor twin|single|events] [--ros-args ...]``.
+
+    twin (default): :class:`TwinExecutor`, a SingleThreadedExecutor with a fast path for the
+    input subscriptions. single: rclpy's SingleThreadedExecutor with batched input callbacks.
+    events:
+    rclpy.experimental.EventsExecutor, lower overhead per message but, in rclpy 7.1.6, it can
+    stop dispatching a subscription that received messages before it was attached.
+    """
+    argv = sys.argv if args is None else args
+    rclpy.init(args=argv)
+    plain = rclpy.utilities.remove_ros_args(argv)[1:]
+    kind = 'twin'
+    if '--executor' in plain:
+        i = plain.index('--executor')
+        kind = plain[i + 1] if i + 1 < len(plain) else ''
+    if kind not in ('events', 'single', 'twin'):
+        print('gear_twin_node: --executor must be twin, single or events', file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    try:
+        node = TwinNode(drain=kind != 'events')
+    except StartupError as exc:
+        print(f'gear_twin_node: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor()
+    elif kind == 'single':
+        executor = SingleThreadedExecutor()
+    else:
+        executor = TwinExecutor()
+    executor.add_node(node)
+    try:
+        # spin() of the experimental EventsExecutor does not return on SIGTERM (rclpy 7.1.6):
+        # spin in slices and stop when the signal handler has shut the context down.
+        while rclpy.ok():
+            try:
+                executor.spin_once(timeout_sec=0.25)
+            except RCLError:
+                if rclpy.ok():
+                    raise
+                break   # a callback raced the signal handler's shutdown: nothing to report
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()
