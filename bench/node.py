@@ -248,18 +248,19 @@ def cross_process(ctx, basis_file, duration, env, block=0.0):
     return np.array(probe.latency), cpu
 
 
-def empty_subscriber(prefix):
+def empty_subscriber(prefix, kind):
     """Child process: a node with raw torque/speed subscriptions whose callbacks do nothing."""
     import rclpy
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.node import _qos
+    from gear_twin.node import _qos, TwinExecutor
     rclpy.init()
     node = rclpy.create_node('bench_empty', namespace=prefix)
     qos = _qos('sensor_data', 100)
-    node.create_subscription(WrenchStamped, 'torque', lambda d: None, qos, raw=True)
-    node.create_subscription(TwistStamped, 'speed', lambda d: None, qos, raw=True)
-    ex = SingleThreadedExecutor()
+    node.input_subscriptions = (
+        node.create_subscription(WrenchStamped, 'torque', lambda d: None, qos, raw=True),
+        node.create_subscription(TwistStamped, 'speed', lambda d: None, qos, raw=True))
+    ex = TwinExecutor() if kind == 'twin' else SingleThreadedExecutor()
     ex.add_node(node)
     try:
         while rclpy.ok():
@@ -268,7 +269,7 @@ def empty_subscriber(prefix):
         pass
 
 
-def rclpy_floor(ctx, duration, env):
+def rclpy_floor(ctx, duration, env, kind):
     """Return the CPU fraction of one core of a process doing only rclpy's 2 kHz dispatch."""
     import psutil
     import rclpy
@@ -276,8 +277,8 @@ def rclpy_floor(ctx, duration, env):
     from gear_twin.params import load_gearset
     from gear_twin.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
-    proc = subprocess.Popen([sys.executable, __file__, '--empty-sub', '--prefix', '/floor'],
-                            env=env, cwd=ROOT)
+    proc = subprocess.Popen([sys.executable, __file__, '--empty-sub', '--prefix', '/floor',
+                             '--executor', kind], env=env, cwd=ROOT)
     node = rclpy.create_node('bench_floor', context=ctx)
     probe = Probe(node, '/floor', record=False)
     ex = SingleThreadedExecutor(context=ctx)
@@ -413,10 +414,12 @@ def main():
     ap.add_argument('--executor', choices=('twin', 'single'), default='twin',
                     help='executor of the twins: twin (TwinExecutor, default) or single'
                     ' (rclpy SingleThreadedExecutor)')
+    ap.add_argument('--async-publish', action='store_true',
+                    help="Fast DDS's asynchronous publication mode (measured: higher latency)")
     opts = ap.parse_args()
     EXECUTOR[0] = opts.executor
     if opts.empty_sub:
-        empty_subscriber(opts.prefix)
+        empty_subscriber(opts.prefix, opts.executor)
         return
     if opts.feed:
         feeder(opts.feed, opts.prefix, opts.duration, 0)
@@ -432,6 +435,8 @@ def main():
     if not basis_file:
         basis_file = os.path.join(tmp.name, 'synthetic20.npz')
         save_basis(basis_file, synthetic_basis(gs, gs.model.n_modes))
+    if opts.async_publish:     # before any rclpy context exists; inherited by the twin process
+        os.environ['RMW_FASTRTPS_PUBLICATION_MODE'] = 'ASYNCHRONOUS'
     domain = 200 + os.getpid() % 30
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
     os.environ['ROS_DOMAIN_ID'] = str(domain)
@@ -439,7 +444,8 @@ def main():
     rclpy.init(context=ctx, domain_id=domain)
     print(f'gear set {gs.name}: internal rate {gs.model.internal_rate:g} Hz, {gs.model.n_modes}'
           f' modes, basis {opts.basis or "synthetic (timing only)"}; 1 kHz input,'
-          f' 1 kHz output (defaults of config/twin_node.yaml); executor {opts.executor}',
+          f' 1 kHz output (defaults of config/twin_node.yaml); executor {opts.executor},'
+          f' publication mode {os.environ.get("RMW_FASTRTPS_PUBLICATION_MODE", "default")}',
           flush=True)
     try:
         us, dyn_us = twin_block_us(gs, basis_file)
@@ -458,10 +464,11 @@ def main():
         print(f'cross-process: {xlat.size} windows, latency p50'
               f' {np.percentile(xlat, 50) * 1e3:.3f} ms, p99 {np.percentile(xlat, 99) * 1e3:.3f}'
               f' ms; twin process CPU {cpu * 100:.1f} % of one core', flush=True)
-        floor = rclpy_floor(ctx, opts.duration, env)
+        floor = {k: rclpy_floor(ctx, opts.duration, env, k) for k in ('single', 'twin')}
         print(f'rclpy floor: a process with two raw subscriptions and empty callbacks at 1 kHz'
-              f' each uses {floor * 100:.1f} % of one core (SingleThreadedExecutor); the twin'
-              f' process above: {cpu * 100:.1f} %; load average {os.getloadavg()[0]:.2f}',
+              f' each uses {floor["single"] * 100:.1f} % of one core under'
+              f' SingleThreadedExecutor, {floor["twin"] * 100:.1f} % under TwinExecutor; the'
+              f' twin process above: {cpu * 100:.1f} %; load average {os.getloadavg()[0]:.2f}',
               flush=True)
         good = search(ctx, basis_file, opts, env, 0.0, 'default config')
         if opts.block > 0.0:

@@ -36,11 +36,19 @@ eta' = lambda eta + u) are propagated with the exact exponential of each mode an
 quadrature for the force: u is interpolated by a degree-4 polynomial on 5 Gauss-Lobatto nodes of
 each piece and integrated exactly against e^{lambda (h - s)} (phi-functions), so the modal error
 is that of the force interpolation only (measured in bench/dynamics.py). Pieces are split at
-every switching instant, so the interpolated force is smooth on each piece.
+every switching instant, so the interpolated force is smooth on each piece. A 'linear' modal
+participation (ModalSet.interpolation) is not smooth at its nodes: there the quadrature uses
+the line of the interval holding the piece start and adds, for every node crossed inside the
+piece, the slope change kappa times int e^{lambda (h - s)} (s - s_k) F(s) ds in closed form
+(Taylor series of the exponential with precomputed (lambda dt)^d / d!, or the exact upward
+recurrence for |lambda (h - s_k)| > 2), so steps and steep sections of P cost one such term per
+node and no accuracy (measured against solve_ivp cut at the nodes: 1e-9).
 Everything runs in one numba kernel per block; there is no per-sample Python.
 
 Approximations (everything else is exact to rounding): a tabulated ('linear') stiffness curve is
-integrated as its 256-cell staircase (StiffnessCurve.staircase); the modal force is interpolated
+integrated as its adaptive staircase (StiffnessCurve.staircase: cell means, level within
+STAIRCASE_TOLERANCE = 0.5 % of the mean stiffness; force error ~3x that, measured in
+test_dynamics); the modal force is interpolated
 (degree 4 per piece, ~1e-8 relative at 20 modes up to 9 kHz, measured); a contact change is
 detected when the gap changes sign between consecutive Lobatto nodes (dt/4 apart), so a
 separation shorter than that which opens and closes between two nodes is missed; the STE phase
@@ -177,6 +185,33 @@ class ModalSet:
     def __call__(self, phase):
         """Return the participation (..., N) at mesh phase phase."""
         return self.interpolant()(phase)
+
+    def simplified(self, tolerance=1e-4):
+        """
+        Return a 'linear' ModalSet with the nodes that linear interpolation does not need.
+
+        A node is dropped when the chord between the kept neighbours stays within
+        tolerance * max|P_i| of every mode's samples in between (greedy, in phase order), so
+        the result differs from the linear interpolant of the samples by at most that; each
+        node is a kink the dynamics integrate, so fewer nodes cost less.
+        """
+        ph, p = self.phase, self.participation
+        if ph.size < 3:
+            return ModalSet(self.frequencies_hz, self.damping_ratio, ph, p, 'linear')
+        scale = tolerance * np.maximum(np.max(np.abs(p), axis=1), 1e-300)[:, None]
+        keep, anchor = [0], 0
+        for j in range(2, ph.size + 1):
+            # Chord from the anchor to node j (j = ph.size: node 0 one period on).
+            xe = ph[j] if j < ph.size else ph[0] + 1.0
+            ye = p[:, j] if j < ph.size else p[:, 0]
+            mid = slice(anchor + 1, j)
+            w = (ph[mid] - ph[anchor]) / (xe - ph[anchor])
+            chord = p[:, anchor, None] + (ye - p[:, anchor])[:, None] * w[None, :]
+            if np.any(np.abs(chord - p[:, mid]) > scale):
+                anchor = j - 1
+                keep.append(anchor)
+        keep = np.array(keep)
+        return ModalSet(self.frequencies_hz, self.damping_ratio, ph[keep], p[:, keep], 'linear')
 
     def truncated(self, n):
         """Return the first n modes."""

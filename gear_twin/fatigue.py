@@ -95,64 +95,6 @@ class SNCurve:
 # Streaming rainflow kernel
 
 @numba.njit(cache=True)
-def _feed_one(c, x, stack, depth, cand, direction, started, out_channel, out_range, out_max,
-              n_out):
-    """Feed one sample x of channel c; append closed cycles from n_out on, return the count."""
-    cap = stack.shape[1]
-    if not started[c]:
-        started[c] = True
-        cand[c] = x
-        direction[c] = 0
-        return n_out
-    d = direction[c]
-    if d == 0:
-        if x != cand[c]:
-            stack[c, 0] = cand[c]
-            depth[c] = 1
-            direction[c] = 1 if x > cand[c] else -1
-            cand[c] = x
-        return n_out
-    dx = x - cand[c]
-    if dx * d > 0.0:
-        cand[c] = x
-        return n_out
-    if dx == 0.0:
-        return n_out
-    # cand is a reversal.
-    if depth[c] == cap:
-        a = stack[c, 0]
-        b = stack[c, 1]
-        out_channel[n_out] = -1 - c
-        out_range[n_out] = abs(a - b)
-        out_max[n_out] = max(a, b)
-        n_out += 1
-        for k in range(cap - 1):
-            stack[c, k] = stack[c, k + 1]
-        depth[c] -= 1
-    stack[c, depth[c]] = cand[c]
-    depth[c] += 1
-    direction[c] = -d
-    cand[c] = x
-    while depth[c] >= 4:
-        k = depth[c]
-        a = stack[c, k - 4]
-        b = stack[c, k - 3]
-        cc = stack[c, k - 2]
-        dd = stack[c, k - 1]
-        inner = abs(b - cc)
-        if inner <= abs(a - b) and inner <= abs(cc - dd):
-            out_channel[n_out] = c
-            out_range[n_out] = inner
-            out_max[n_out] = max(b, cc)
-            n_out += 1
-            stack[c, k - 3] = dd
-            depth[c] = k - 2
-        else:
-            break
-    return n_out
-
-
-@numba.njit(cache=True)
 def _feed(channels, values, stack, depth, cand, direction, started,
           out_channel, out_range, out_max):
     """
@@ -163,9 +105,60 @@ def _feed(channels, values, stack, depth, cand, direction, started,
     a negative channel id, -1 - channel).
     """
     n_out = 0
+    cap = stack.shape[1]
     for i in range(values.shape[0]):
-        n_out = _feed_one(channels[i], values[i], stack, depth, cand, direction, started,
-                          out_channel, out_range, out_max, n_out)
+        c = channels[i]
+        x = values[i]
+        if not started[c]:
+            started[c] = True
+            cand[c] = x
+            direction[c] = 0
+            continue
+        d = direction[c]
+        if d == 0:
+            if x != cand[c]:
+                stack[c, 0] = cand[c]
+                depth[c] = 1
+                direction[c] = 1 if x > cand[c] else -1
+                cand[c] = x
+            continue
+        dx = x - cand[c]
+        if dx * d > 0.0:
+            cand[c] = x
+            continue
+        if dx == 0.0:
+            continue
+        # cand is a reversal.
+        if depth[c] == cap:
+            a = stack[c, 0]
+            b = stack[c, 1]
+            out_channel[n_out] = -1 - c
+            out_range[n_out] = abs(a - b)
+            out_max[n_out] = max(a, b)
+            n_out += 1
+            for k in range(cap - 1):
+                stack[c, k] = stack[c, k + 1]
+            depth[c] -= 1
+        stack[c, depth[c]] = cand[c]
+        depth[c] += 1
+        direction[c] = -d
+        cand[c] = x
+        while depth[c] >= 4:
+            k = depth[c]
+            a = stack[c, k - 4]
+            b = stack[c, k - 3]
+            cc = stack[c, k - 2]
+            dd = stack[c, k - 1]
+            inner = abs(b - cc)
+            if inner <= abs(a - b) and inner <= abs(cc - dd):
+                out_channel[n_out] = c
+                out_range[n_out] = inner
+                out_max[n_out] = max(b, cc)
+                n_out += 1
+                stack[c, k - 3] = dd
+                depth[c] = k - 2
+            else:
+                break
     return n_out
 
 
@@ -185,8 +178,8 @@ def _inverse_life(s, s_knee, n_knee, k1, k2, s_static):
 
 
 @numba.njit(cache=True)
-def _damage_update(teeth, stress, stack, depth, cand, direction, started, out_channel,
-                   out_range, out_max, touched, closed, cycles, residue, sn):
+def _damage_update(teeth, stress, stack, depth, cand, direction, started, touched, closed,
+                   cycles, residue, sn):
     """
     Count stress (K, 2) of teeth (K, 2) (pair 0 then pair 1 per sample) and update the damage.
 
@@ -201,6 +194,9 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, out_ch
         for j in range(2):
             if teeth[k, j] < 0 or teeth[k, j] >= n_teeth:
                 return -1.0              # state untouched: the caller raises
+    channels = np.empty(2 * teeth.shape[0], dtype=np.int64)
+    values = np.empty(2 * teeth.shape[0])
+    m = 0
     for k in range(teeth.shape[0]):
         for j in range(2):
             x = stress[k, j]
@@ -208,17 +204,24 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, out_ch
                 continue
             c = teeth[k, j]
             touched[c] = True
-            n = _feed_one(c, x, stack, depth, cand, direction, started, out_channel,
-                          out_range, out_max, 0)
-            for i in range(n):
-                ch = out_channel[i]
-                cnt = 1.0
-                if ch < 0:
-                    ch = -1 - ch
-                    cnt = 0.5
-                s_eq = math.sqrt(max(out_max[i], 0.0) * out_range[i])
-                closed[ch] += cnt * _inverse_life(s_eq, s_knee, n_knee, k1, k2, s_static)
-                cycles[ch] += cnt
+            channels[m] = c
+            values[m] = x
+            m += 1
+    cap = m + n_teeth + 2
+    out_channel = np.empty(cap, dtype=np.int64)
+    out_range = np.empty(cap)
+    out_max = np.empty(cap)
+    n = _feed(channels[:m], values[:m], stack, depth, cand, direction, started, out_channel,
+              out_range, out_max)
+    for i in range(n):
+        ch = out_channel[i]
+        cnt = 1.0
+        if ch < 0:
+            ch = -1 - ch
+            cnt = 0.5
+        s_eq = math.sqrt(max(out_max[i], 0.0) * out_range[i])
+        closed[ch] += cnt * _inverse_life(s_eq, s_knee, n_knee, k1, k2, s_static)
+        cycles[ch] += cnt
     worst = 0.0
     for c in range(closed.shape[0]):
         if touched[c]:
@@ -364,8 +367,6 @@ class ToothDamage:
         self.cycles = np.zeros(self.teeth)    # closed cycles counted per tooth
         self._residue = np.zeros(self.teeth)  # half-cycle damage of each open residue
         self._touched = np.zeros(self.teeth, dtype=np.bool_)
-        cap = self._counter._stack.shape[1] + 2
-        self._out = (np.empty(cap, dtype=np.int64), np.empty(cap), np.empty(cap))
         c = self.curve
         self._sn = np.array([c.s_knee, c.n_knee, c.k1, c.k2, c.s_static], dtype=float)
         self._rate = 0.0
@@ -385,8 +386,7 @@ class ToothDamage:
                              f' {stress.shape} differ')
         rc = self._counter
         d = _damage_update(tooth, stress, rc._stack, rc._depth, rc._cand, rc._dir, rc._started,
-                           *self._out, self._touched, self.closed, self.cycles, self._residue,
-                           self._sn)
+                           self._touched, self.closed, self.cycles, self._residue, self._sn)
         if d < 0.0:
             raise ValueError('ToothDamage.update: tooth id outside [0, teeth)')
         if duration > 0.0:

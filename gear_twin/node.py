@@ -35,6 +35,7 @@ from gear_twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJEC
 from gear_twin.params import config_hash, ConfigError, load_gearset
 from gear_twin.resources import default_gearset_path
 from geometry_msgs.msg import TwistStamped, WrenchStamped
+import numba
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
@@ -169,18 +170,53 @@ def window_values(block, n_windows, life_clamp=LIFE_CLAMP):
     The series rows give the last sample, max, min and mean of each window; block scalars
     (damage, remaining life, clamped to life_clamp) are repeated in every column and window.
     """
-    series = np.stack([np.asarray(getattr(block, q), dtype=np.float64)
-                       for q, _ in QUANTITIES[:_SERIES]])
-    w = series.reshape(_SERIES, n_windows, -1)
+    series = [np.asarray(getattr(block, q), dtype=np.float64) for q, _ in QUANTITIES[:_SERIES]]
+    n = series[0].size
+    if n_windows < 1 or n % n_windows or any(a.shape != (n,) for a in series):
+        raise ValueError(f'window_values: {n} samples per series (all 1-D, equal length) do not'
+                         f' split into {n_windows} windows')
     out = np.empty((n_windows, len(QUANTITIES), len(STATS)))
-    out[:, :_SERIES, 0] = w[:, :, -1].T
-    out[:, :_SERIES, 1] = w.max(axis=2).T
-    out[:, :_SERIES, 2] = w.min(axis=2).T
-    out[:, :_SERIES, 3] = w.mean(axis=2).T
+    _window_stats(out, n // n_windows, *series)
     scalars = [float(getattr(block, q)) for q, _ in QUANTITIES[_SERIES:]]
     scalars = [min(v, life_clamp) if v > 0 else v for v in scalars]
     out[:, _SERIES:, :] = np.asarray(scalars)[None, :, None]
     return out
+
+
+@numba.njit(cache=True)
+def _window_stats(out, m, a0, a1, a2, a3, a4, a5, a6, a7, a8, a9):
+    """Fill out[w, q, :] = (last, max, min, mean) of window w (m samples) of series q."""
+    _stats_row(out, 0, m, a0)
+    _stats_row(out, 1, m, a1)
+    _stats_row(out, 2, m, a2)
+    _stats_row(out, 3, m, a3)
+    _stats_row(out, 4, m, a4)
+    _stats_row(out, 5, m, a5)
+    _stats_row(out, 6, m, a6)
+    _stats_row(out, 7, m, a7)
+    _stats_row(out, 8, m, a8)
+    _stats_row(out, 9, m, a9)
+
+
+@numba.njit(cache=True)
+def _stats_row(out, q, m, a):
+    """Window statistics of one series (see _window_stats)."""
+    for w in range(out.shape[0]):
+        lo = w * m
+        hi = a[lo]
+        mn = a[lo]
+        total = 0.0
+        for k in range(lo, lo + m):
+            x = a[k]
+            if x > hi:
+                hi = x
+            if x < mn:
+                mn = x
+            total += x
+        out[w, q, 0] = a[lo + m - 1]
+        out[w, q, 1] = hi
+        out[w, q, 2] = mn
+        out[w, q, 3] = total / m
 
 
 # ---------------------------------------------------------------------------------------------
@@ -331,6 +367,22 @@ class TwinNode(Node):
             raise
 
     # --- setup --------------------------------------------------------------------------
+    def _warm_up(self, steps=64):
+        """
+        Advance the core once on a short rated block, then reset it.
+
+        The compiled kernels (numba, cached on disk) load or compile here, before any input
+        arrives, instead of stalling the first input callback (tens of seconds on a cold cache).
+        """
+        start = time.perf_counter()
+        rating = self._gearset.rating
+        try:
+            self._core.advance(np.full(steps, rating.torque), np.full(steps, rating.speed))
+            self._core.reset()
+        except (ValueError, RuntimeError) as exc:
+            raise StartupError(f'the twin core failed its start-up run: {exc}') from None
+        self.get_logger().info(f'twin kernels ready in {time.perf_counter() - start:.2f} s')
+
     def _setup(self):
         self._recorder = None
         self._viewer = None
@@ -350,6 +402,7 @@ class TwinNode(Node):
                                ' gear_twin.dynamics are missing or broken') from None
         except (ConfigError, ValueError) as exc:
             raise StartupError(f'cannot build the twin: {exc}') from None
+        self._warm_up()
         self._rate = float(self._gearset.model.internal_rate)
         try:
             self._window = self._window_steps(p['output_rate'])
@@ -1148,9 +1201,8 @@ def main(args=None):
 
     twin (default): :class:`TwinExecutor`, a SingleThreadedExecutor with a fast path for the
     input subscriptions. single: rclpy's SingleThreadedExecutor with batched input callbacks.
-    events:
-    rclpy.experimental.EventsExecutor, lower overhead per message but, in rclpy 7.1.6, it can
-    stop dispatching a subscription that received messages before it was attached.
+    events: rclpy.experimental.EventsExecutor, lower overhead per message but, in rclpy 7.1.6,
+    it can stop dispatching a subscription that received messages before it was attached.
     """
     argv = sys.argv if args is None else args
     rclpy.init(args=argv)

@@ -65,6 +65,8 @@ class TwinBlock:
         return int(self.t.size)
 
 
+#: Nodes of P dropped where linear interpolation stays within this fraction of max|P_i|.
+PARTICIPATION_TOLERANCE = 1e-4
 #: Phase half-width (-) of the load-share steps at the pair entry (0) and exit (eps_alpha - 1).
 SHARE_STEP_WIDTH = 1e-7
 
@@ -79,7 +81,9 @@ def modal_set_from_basis(gearset, basis, geom=None):
     grid phase of the same contact state, SHARE_STEP_WIDTH either side). Interpolation is
     linear, which the dynamics integrate exactly across every node, so the steps stay steps
     (not spread over a grid cell) and P never leaves the range of its samples; the stress
-    tables (np.interp of the same samples) see the same P.
+    tables (np.interp of the same samples) see the same P. Nodes that linear interpolation
+    does not need (within PARTICIPATION_TOLERANCE) are dropped: each one costs the dynamics a
+    kink.
     """
     geom = geom or pair_geometry(gearset)
     grid = np.asarray(basis.phase_grid, dtype=float)
@@ -108,9 +112,10 @@ def modal_set_from_basis(gearset, basis, geom=None):
     share = np.where(np.isfinite(pos), share, 0.0)
     share /= np.maximum(share.sum(axis=1, keepdims=True), 1e-300)
     part = basis.mesh_participation(pos, share)                  # (P, N)
-    return ModalSet(frequencies_hz=np.asarray(basis.frequencies, dtype=float),
+    full = ModalSet(frequencies_hz=np.asarray(basis.frequencies, dtype=float),
                     damping_ratio=np.asarray(basis.modal_damping, dtype=float),
                     phase=phase, participation=part.T, interpolation='linear')
+    return full.simplified(PARTICIPATION_TOLERANCE)
 
 
 class Twin:
@@ -143,6 +148,7 @@ class Twin:
         self.resonance = ResonanceChecker(self.modes, gearset.pinion.teeth, harmonics, band)
         self._teeth = (int(gearset.pinion.teeth), int(gearset.wheel.teeth))
         self._active = {}
+        self._quiet = None
         self._cycle = 0
         self._last = None
 
@@ -184,6 +190,7 @@ class Twin:
             f.reset()
         self.resonance.reset()
         self._active = {}
+        self._quiet = None
         self._cycle = 0
         self._last = None
 
@@ -207,9 +214,17 @@ class Twin:
             raise ValueError(f'Twin.advance: speed = {speed.min():g} rad/s: allowed [0, inf)')
         phase0 = self.state.mesh_phase
         dyn = advance(self.model, self.state, torque, speed)
-        force = _finite(dyn.force_dynamic)
-        stress = estimate(self.tables, dyn.mesh_phase, force,
+        stress = estimate(self.tables, dyn.mesh_phase, dyn.force_dynamic,
                           dyn.modal_q if self.tables.n_modes else None)
+        # Last NaN guard on every output series, one compiled pass over all of them.
+        series = [dyn.force_dynamic, dyn.mesh_frequency, dyn.force_static, dyn.dynamic_factor,
+                  dyn.deflection, stress.root_pinion, stress.root_wheel, stress.contact]
+        bad = _non_finite_mask(*series)
+        if bad:
+            for i in range(len(series)):
+                if bad & (1 << i):
+                    series[i] = _finite(series[i], 1.0 if i == 3 else 0.0)
+        force = series[0]
         # Tooth indices: the pair entering at the start of mesh cycle n is tooth n mod z.
         ph = dyn.mesh_phase
         n = ph.size
@@ -225,13 +240,10 @@ class Twin:
             self._last = (float(ph[-1]), float(force[-1]))
         return TwinBlock(
             t=dyn.t, torque=torque, speed=speed, mesh_phase=ph,
-            mesh_frequency=_finite(dyn.mesh_frequency), force_dynamic=force,
-            force_static=_finite(dyn.force_static),
-            dynamic_factor=_finite(dyn.dynamic_factor, 1.0),
-            deflection=_finite(dyn.deflection), contact=dyn.contact,
-            root_stress_pinion=_finite(stress.root_pinion),
-            root_stress_wheel=_finite(stress.root_wheel),
-            contact_stress=_finite(stress.contact),
+            mesh_frequency=series[1], force_dynamic=force, force_static=series[2],
+            dynamic_factor=series[3], deflection=series[4], contact=dyn.contact,
+            root_stress_pinion=series[5], root_stress_wheel=series[6],
+            contact_stress=series[7],
             damage_pinion=d_p, damage_wheel=d_w,
             life_remaining_pinion=self.fatigue[0].life_remaining(),
             life_remaining_wheel=self.fatigue[1].life_remaining(),
@@ -239,12 +251,15 @@ class Twin:
 
     def _warnings(self, speed, contact, damage):
         """Update the active conditions; return the messages of those that just began."""
-        now = {}
-        if speed.size:
-            texts = self.resonance.check(float(speed.sum()) / speed.size)
-            for key, text in zip(sorted(self.resonance.active), texts):
-                now[('resonance',) + key] = text
+        texts = self.resonance.check(float(speed.sum()) / speed.size) if speed.size else ()
         sep = int(np.count_nonzero(contact != 1)) if contact.size else 0
+        quiet = (texts, sep == 0, damage[0] < 1.0, damage[1] < 1.0)
+        if quiet == self._quiet:
+            return ()          # same resonance texts, no contact loss, no failure: no change
+        self._quiet = quiet if sep == 0 and damage[0] < 1.0 and damage[1] < 1.0 else None
+        now = {}
+        for key, text in zip(sorted(self.resonance.active), texts):
+            now[('resonance',) + key] = text
         if sep:
             now[('contact',)] = (f'contact loss: teeth off the drive flank for {sep} of '
                                  f'{contact.size} samples (backlash, t = {self.t:.4f} s)')
@@ -294,6 +309,23 @@ def _finite(a, fill=0.0):
     if _all_finite(a):
         return a
     return np.where(np.isfinite(a), a, fill)
+
+
+@numba.njit(cache=True)
+def _non_finite_mask(a0, a1, a2, a3, a4, a5, a6, a7):
+    """Return a bit mask of which of the eight float arrays hold a non-finite value."""
+    return (_has_non_finite(a0) | _has_non_finite(a1) << 1 | _has_non_finite(a2) << 2
+            | _has_non_finite(a3) << 3 | _has_non_finite(a4) << 4 | _has_non_finite(a5) << 5
+            | _has_non_finite(a6) << 6 | _has_non_finite(a7) << 7)
+
+
+@numba.njit(cache=True)
+def _has_non_finite(a):
+    """Return 1 if the 1-D array a holds a NaN or Inf, else 0."""
+    for k in range(a.shape[0]):
+        if not math.isfinite(a[k]):
+            return 1
+    return 0
 
 
 @numba.njit(cache=True)

@@ -3,9 +3,11 @@ Recording in a real gear_twin_node: SIGKILL, SIGTERM and an unwritable bag direc
 
 The node runs as its own process (the console script, record:=true, a unique ROS_DOMAIN_ID);
 this test publishes stamped torque/speed at 1 kHz over reliable QoS and knows exactly what it
-sent. The bag is read back with gear_twin.bag (recovering scan) and rosbags (independent).
+sent, and follows the node's /diagnostics to know what the node had received and when. The bag
+is read back with gear_twin.bag (recovering scan) and rosbags (independent).
 """
 
+from collections import namedtuple
 import os
 from pathlib import Path
 import signal
@@ -31,8 +33,21 @@ from rosbags.typesys import get_typestore, Stores
 
 NODE = Path(sys.executable).parent / 'gear_twin_node'
 NS = '/bagtest'
-RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+OUTPUT_RATE = 100.0
+#: Everything one test publishes fits in the history of both ends (KEEP_LAST, reliable): a
+#: busy node only delays messages, DDS drops none, and what the node took is a prefix of what
+#: was sent.
+MAX_SENT = 9000
+DEPTH = 10000
+RELIABLE = QoSProfile(depth=DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 DOMAIN = 40 + os.getpid() % 50
+#: One /diagnostics report of the node, with the wall time (ns) it was received here.
+Report = namedtuple('Report', 'wall_ns torque speed rejected windows lag_s')
+#: Generous bounds for a loaded 2-core machine; a normal run takes a few seconds.
+TIMEOUT = 60.0
+#: For waits that include the node compiling its kernels (only if it cannot use the cache that
+#: warm_kernels wrote, e.g. after an edit of the core in between: minutes on a loaded machine).
+COMPILE_TIMEOUT = 180.0
 
 
 def _msg(kind, stamp_ns, value):
@@ -48,7 +63,12 @@ def _msg(kind, stamp_ns, value):
 
 
 class Driver:
-    """Publish torque and speed at 1 kHz; remember every stamp sent and when."""
+    """
+    Publish torque and speed at 1 kHz; remember every stamp sent and when.
+
+    Also follows the node's /diagnostics: ``seen`` lists a :data:`Report` of each of its
+    reports (accepted and rejected inputs, windows published, twin lag).
+    """
 
     def __init__(self, domain):
         self.ctx = Context()
@@ -58,21 +78,51 @@ class Driver:
                                                    TwistStamped, f'{NS}/{k}', RELIABLE)
                      for k in ('torque', 'speed')}
         self.sent = []          # (stamp_ns, wall_ns) per torque message
+        self.seen = []
         self.stop = threading.Event()
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                      QoSProfile(depth=100))
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
 
-    def wait_for_node(self, timeout=60.0):
+    def _on_diagnostics(self, msg):
+        now = time.time_ns()
+        values = {}
+        for s in msg.status:
+            if s.name.startswith(f'{NS}/') and s.name.endswith((': inputs', ': twin')):
+                values.update({kv.key: kv.value for kv in s.values})
+        if 'torque_accepted' in values and 'windows_published' in values:
+            rejected = sum(int(v) for k, v in values.items() if k.startswith('rejected_'))
+            self.seen.append(Report(now, int(values['torque_accepted']),
+                                    int(values['speed_accepted']), rejected,
+                                    int(values['windows_published']),
+                                    float(values['lag_s'])))
+
+    def spin_until(self, condition, timeout=TIMEOUT):
+        """Spin (for /diagnostics) until condition() is true; return whether it became so."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if all(p.get_subscription_count() > 0 for p in self.pubs.values()):
+            if condition():
                 return True
-            time.sleep(0.05)
-        return False
+            self.executor.spin_once(timeout_sec=0.02)
+        return condition()
 
-    def run(self, seconds=None):
+    def wait_for_node(self, timeout=TIMEOUT):
+        """Wait until the node subscribes to both inputs and its executor reports."""
+        return self.spin_until(lambda: self.seen and all(
+            p.get_subscription_count() > 0 for p in self.pubs.values()), timeout)
+
+    def accepted(self, before_ns=None):
+        """Return the last report (received before before_ns) of the node's accepted inputs."""
+        seen = [s for s in self.seen if before_ns is None or s[0] < before_ns]
+        return seen[-1] if seen else Report(0, 0, 0, 0, 0, 0.0)
+
+    def run(self, seconds=None, count=None):
         t_start = time.monotonic()
         i = 0
-        while not self.stop.is_set() and (seconds is None or
-                                          time.monotonic() - t_start < seconds):
+        while not self.stop.is_set() and len(self.sent) < MAX_SENT and (
+                seconds is None or time.monotonic() - t_start < seconds) and (
+                count is None or i < count):
             due = t_start + i * 1e-3
             delay = due - time.monotonic()
             if delay > 0:
@@ -84,8 +134,30 @@ class Driver:
             i += 1
 
     def close(self):
+        self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
+
+
+@pytest.fixture(scope='module')
+def warm_kernels():
+    """
+    Compile the twin's numba kernels in this process before a node process needs them.
+
+    They are cache=True: compiled here, they are written to gear_twin's __pycache__ and the
+    node process loads them from disk (milliseconds) instead of compiling them at its first
+    input, which takes 10-30 s on a fresh clone (or after an edit of the core) under load.
+    Same gear set, no basis, same block length and input values as the node below.
+    """
+    from gear_twin.node import make_core
+    from gear_twin.params import load_gearset
+    from gear_twin.resources import default_gearset_path
+    gearset = load_gearset(default_gearset_path())
+    core = make_core(gearset, None, 0.10)
+    n = int(round(gearset.model.internal_rate / OUTPUT_RATE))
+    for _ in range(3):
+        block = core.advance(np.full(n, 89.5), np.full(n, 83.78))
+    assert np.isfinite(block.force_dynamic).all()
 
 
 def start_node(tmp_path, domain):
@@ -93,11 +165,16 @@ def start_node(tmp_path, domain):
         pytest.skip(f'{NODE} is not installed')
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
     # --executor single: with the node's default EventsExecutor (rclpy.experimental) the
-    # process handled no message and ignored SIGTERM on this machine (reported to issue 5)
+    # process handled no message and ignored SIGTERM on this machine (reported to issue 5).
+    # stale_timeout and max_lag far above any scheduling stall of a loaded machine: the node
+    # must process every sample as the offline replay does (which has no wall-clock rules),
+    # not hold a stream or skip input while it waits for the CPU.
     cmd = [str(NODE), '--executor', 'single', '--ros-args', '-r', f'__ns:={NS}',
            '-p', 'record:=true',
            '-p', f'record_dir:={tmp_path / "bag"}', '-p', 'input_qos:=reliable',
-           '-p', 'input_qos_depth:=10000', '-p', 'output_rate:=100.0']
+           '-p', f'input_qos_depth:={DEPTH}', '-p', f'output_rate:={OUTPUT_RATE}',
+           '-p', 'diagnostics_period:=0.1', '-p', 'stale_timeout:=10.0',
+           '-p', 'max_lag:=600.0']
     log = open(tmp_path / 'node.log', 'wb')
     return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
 
@@ -122,28 +199,53 @@ def torque_stamps(directory, report):
 
 
 @pytest.mark.parametrize('sig', [signal.SIGKILL, signal.SIGTERM])
-def test_node_recording_survives_kill_and_term(tmp_path, sig):
+def test_node_recording_survives_kill_and_term(tmp_path, sig, warm_kernels):
     domain = DOMAIN + (0 if sig == signal.SIGKILL else 1)
     proc = start_node(tmp_path, domain)
     driver = Driver(domain)
+    log = tmp_path / 'node.log'
+    thread = threading.Thread(target=driver.run, daemon=True,
+                              kwargs={'seconds': None if sig == signal.SIGKILL else 2.0})
     try:
-        assert driver.wait_for_node(), (tmp_path / 'node.log').read_text()
-        time.sleep(0.3)
+        assert driver.wait_for_node(), log.read_text()
         if sig == signal.SIGKILL:
-            thread = threading.Thread(target=driver.run, daemon=True)
-            thread.start()
-            time.sleep(2.5)
+            # a first window computed: the kernels are loaded (or compiled) before the stream
+            driver.run(count=50)
+            assert driver.spin_until(lambda: driver.accepted().windows > 0, COMPILE_TIMEOUT), \
+                (driver.seen[-1:], log.read_text())
+        t_start = time.time_ns()
+        thread.start()
+        if sig == signal.SIGKILL:
+            # Kill while messages are still arriving, once the node has reported (here, more
+            # than 1.1 s ago) that it took over 1500 samples per input, and not before 2.5 s.
+            def ready():
+                now = time.time_ns()
+                old = driver.accepted(now - 1_100_000_000)
+                return now - t_start > 2.5e9 and min(old.torque, old.speed) > 1500
+            assert driver.spin_until(ready), (driver.seen[-1:], len(driver.sent),
+                                              log.read_text())
+            assert thread.is_alive()    # still sending
             kill_ns = time.time_ns()
-            proc.send_signal(sig)       # while messages are still arriving
-            proc.wait(10)
+            proc.send_signal(sig)
+            proc.wait(TIMEOUT)
             driver.stop.set()
             thread.join()
         else:
-            driver.run(seconds=2.0)
-            time.sleep(0.5)             # every message delivered and recorded
+            # SIGTERM once the node reports it took every sample sent (all are then queued
+            # for the bag) and the twin has caught up with them (a node that was held up,
+            # e.g. compiling, advances 50 ms of input per callback): none may be lost.
+            def received():
+                rep = driver.accepted()
+                return (not thread.is_alive() and min(rep.torque, rep.speed) >= len(driver.sent)
+                        and rep.lag_s < 2.0 / OUTPUT_RATE)
+            assert driver.spin_until(received, COMPILE_TIMEOUT), (
+                driver.seen[-1:], len(driver.sent), log.read_text())
             proc.send_signal(sig)
-            assert proc.wait(15) == 0, (tmp_path / 'node.log').read_text()
+            assert proc.wait(TIMEOUT) == 0, log.read_text()
     finally:
+        driver.stop.set()
+        if thread.is_alive():
+            thread.join()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
@@ -153,11 +255,16 @@ def test_node_recording_survives_kill_and_term(tmp_path, sig):
     got = set(torque_stamps(directory, report))
     sent = driver.sent
     assert len(sent) > 1500
+    # stamps only increase: the node rejects none, so what it accepted is what it received
+    assert driver.seen and driver.seen[-1].rejected == 0, driver.seen[-1:]
     if sig == signal.SIGKILL:
-        # everything that arrived more than a second before the kill is on disk
-        old = [s for s, wall in sent if wall < kill_ns - 1.0e9]
-        assert len(old) > 1000
+        # everything the node had received more than a second before the kill is on disk;
+        # reliable in-order delivery with nothing dropped: that is the first n sent
+        n = driver.accepted(kill_ns - 1_000_000_000).torque
+        assert n > 1000
+        old = [s for s, _ in sent[:n]]
         assert set(old) <= got
+        assert got <= {s for s, _ in sent}
         assert not report.complete                  # no summary after a SIGKILL
         bag.reindex(directory)                      # repaired: independent readers accept it
     else:
@@ -173,7 +280,7 @@ def test_node_recording_survives_kill_and_term(tmp_path, sig):
         from gear_twin.params import load_gearset
         from gear_twin.resources import default_gearset_path
         summary = replay.replay_bag(directory, load_gearset(default_gearset_path()),
-                                    out_dir=tmp_path / 'replayed', output_rate=100.0)
+                                    out_dir=tmp_path / 'replayed', output_rate=OUTPUT_RATE)
         assert set(summary.topics.skipped) == {f'{NS}/mesh_force', f'{NS}/window',
                                                f'{NS}/resonance'}
         node_w, replay_w = windows(directory), windows(tmp_path / 'replayed')

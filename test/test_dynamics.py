@@ -6,7 +6,7 @@ from gear_twin.dynamics import (advance, build_model, characteristic_polynomial,
                                 characteristic_roots, characteristic_roots_numeric,
                                 DynamicsState, MeshModel, ModalSet, paper_matrices,
                                 solve_reference, static_deflection)
-from gear_twin.mesh_stiffness import constant_curve, iso_mesh_stiffness
+from gear_twin.mesh_stiffness import constant_curve, iso_mesh_stiffness, STAIRCASE_TOLERANCE
 from gear_twin.params import ConfigError, Damping, load_gearset
 from gear_twin.resources import default_gearset_path
 import numpy as np
@@ -280,8 +280,9 @@ def test_tabulated_stiffness_from_a_basis(gearset):
     assert model.mean_stiffness == pytest.approx(4e8, rel=1e-12)
     block, _ = run(model, np.full(2000, 89.5), np.full(2000, 10.0), torque=89.5)
     # Slow mesh (60 Hz mesh frequency): F_d follows the applied force within the staircase's
-    # level steps (2 pi 0.25 / 256 = 0.6 % per cell, ringing lightly damped).
-    assert np.max(np.abs(block.dynamic_factor[-1000:] - 1.0)) < 0.01
+    # level steps (at most 2 STAIRCASE_TOLERANCE of the mean per cell boundary; each step
+    # rings lightly damped: 1.1 % measured at tolerance 5e-3).
+    assert np.max(np.abs(block.dynamic_factor[-1000:] - 1.0)) < 3.0 * STAIRCASE_TOLERANCE
     # ... and the stepping is exact for that staircase (independent solve_ivp reference).
     state = DynamicsState(model)
     state.reset(torque=89.5)
@@ -345,14 +346,14 @@ def test_grazing_separation_between_nodes_is_caught(gearset):
     assert np.max(np.abs(sine - ref['deflection'])) > 5e-6 * x_s
 
 
-def step_modes(interpolation='linear', width=2e-9):
+def step_modes(interpolation='linear', width=2e-9, frequencies=(8200.0, 3100.0)):
     # Two modes whose participation steps by +8 % over `width` of phase at phase 0.5 and by
     # -5 % at 0.8 (like a load-share step where a pair leaves or enters), smooth elsewhere.
     ph = np.sort(np.concatenate([np.arange(16) / 16, [0.5 + width, 0.8 + width]]))
     smooth = 1.0 + 0.1 * np.sin(2 * np.pi * ph)
     steps = 1.0 + 0.08 * (ph > 0.5 + width / 2) - 0.05 * (ph > 0.8 + width / 2)
     part = np.array([0.2 * smooth * steps, -0.1 * smooth * steps])
-    return ModalSet([8200.0, 3100.0], [0.02, 0.05], ph, part, interpolation)
+    return ModalSet(list(frequencies), [0.02, 0.05], ph, part, interpolation)
 
 
 def modal_reference(model, phase0, speed, torque, n):
@@ -424,9 +425,11 @@ def test_step_like_participation_slow_load_is_static_and_matches_solve_ivp(gears
 def test_step_like_participation_against_solve_ivp_at_speed(gearset):
     # Square-wave stiffness (its breakpoints split the steps: pieces of any length) + STE.
     gs = gearset.with_model(transmission_error=(0.5e-6,))
-    for interpolation, width in (('linear', 2e-9), ('linear', 1e-3)):
-        model = build_model(gs, modal=step_modes(interpolation, width))
-        n, speed, t1 = 700, 800.0 * math.pi / 30.0, 89.5
+    # A 30 kHz mode (|lambda dt| = 3.8) takes the closed-form path at the nodes.
+    for width, freqs in ((2e-9, (8200.0, 3100.0)), (1e-3, (8200.0, 3100.0)),
+                         (2e-9, (8200.0, 30000.0))):
+        model = build_model(gs, modal=step_modes('linear', width, freqs))
+        n, speed, t1 = 300, 800.0 * math.pi / 30.0, 89.5
         state = DynamicsState(model)
         state.reset(torque=t1, phase=0.3, speed=speed)
         # The reference starts from the same state (static deflection + STE, static modes).
@@ -435,3 +438,63 @@ def test_step_like_participation_against_solve_ivp_at_speed(gearset):
         err = np.max(np.abs(block.modal_q - ref), axis=0) / np.max(np.abs(ref), axis=0)
         assert np.all(err < 1e-6), (width, err)
         assert np.max(np.abs(block.modal_q[:, 0])) > 1.05 * abs(ref[0, 0])
+
+
+def test_tabulated_fe_like_curve_against_solve_ivp_on_the_linear_curve(gearset):
+    # An FE-like curve: 200 samples, double/single contact levels 5.2e8 / 3.2e8 N/m (the step
+    # spread over one sample interval by the linear interpolation) and a 5 % ripple. The
+    # reference integrates the linear curve itself (no staircase), cut at every sample.
+    from scipy.integrate import solve_ivp
+
+    class Basis:
+        phase_grid = np.arange(200) / 200
+        mesh_stiffness = (np.where(phase_grid < 0.75, 5.2e8, 3.2e8)
+                          * (1 + 0.05 * np.sin(2 * np.pi * phase_grid)))
+
+    model = build_model(gearset.with_model(stiffness_model='tabulated'), basis=Basis())
+    curve = model.stiffness
+    bp, levels = curve.staircase()
+    assert np.sum(levels * np.diff(np.concatenate([bp, [1.0]]))) == pytest.approx(
+        np.mean(Basis.mesh_stiffness), rel=1e-13)                 # mean kept exactly
+    assert bp.size < 120                                          # 448 cells before
+    n, speed, t1 = 1000, 800.0 * math.pi / 30.0, 89.5
+    block, _ = run(model, np.full(n, t1), np.full(n, speed), torque=t1, speed=speed)
+    m, c = model.equivalent_mass, model.mesh_damping
+    fz = speed * model.pinion_teeth / (2 * math.pi)
+    f = t1 / model.base_radius_pinion
+    t_out = block.t
+    nodes = (np.arange(0.0, 12.0)[:, None] + curve.phase[None, :]).ravel()
+    cuts = np.sort(nodes[nodes > 0.0]) / fz
+    edges = np.concatenate([[0.0], cuts[cuts < t_out[-1]], [t_out[-1]]])
+
+    def rhs(t, y):
+        return [y[1], (f - float(curve(fz * t)) * y[0] - c * y[1]) / m]
+    y = [f / float(curve(0.0)), 0.0]
+    x_ref, v_ref = np.empty(n), np.empty(n)
+    for a, b in zip(edges[:-1], edges[1:]):
+        sol = solve_ivp(rhs, (a, b), y, method='DOP853', rtol=1e-11, atol=[1e-18, 1e-14],
+                        dense_output=True)
+        sel = (t_out > a) & (t_out <= b)
+        if np.any(sel):
+            x_ref[sel], v_ref[sel] = sol.sol(t_out[sel])
+        y = sol.y[:, -1]
+    f_ref = curve(fz * t_out) * x_ref + c * v_ref
+    # Level within STAIRCASE_TOLERANCE of the curve: force error a few times that (1.5e-2
+    # of F_s measured at 5e-3; the old 256-cell staircase: 0.27), deflection below it.
+    assert np.max(np.abs(block.force_dynamic - f_ref)) / f < 4.0 * STAIRCASE_TOLERANCE
+    assert np.max(np.abs(block.deflection - x_ref)) / np.max(x_ref) < 2.0 * STAIRCASE_TOLERANCE
+
+
+def test_simplified_linear_participation_within_tolerance():
+    ph = np.arange(200) / 200
+    part = np.array([np.interp(ph, [0, 0.3, 0.3001, 0.7, 1], [1.0, 1.2, 0.9, 1.1, 1.0]),
+                     0.5 + 0.1 * np.sin(2 * np.pi * ph)])
+    full = ModalSet([2000.0, 5000.0], [0.02, 0.02], ph, part, 'linear')
+    slim = full.simplified(1e-3)
+    assert slim.interpolation == 'linear' and slim.phase.size < 60
+    fine = np.linspace(0.0, 1.0, 20001)
+    dev = np.abs(slim(fine) - full(fine)) / np.max(np.abs(part), axis=1)
+    assert np.max(dev) <= 1e-3 * (1 + 1e-9)
+    # The kept nodes are samples; the corners of the piecewise-linear first mode survive.
+    assert np.all(np.isin(slim.phase, ph))
+    assert 0.3 in slim.phase and 0.7 in slim.phase

@@ -99,6 +99,22 @@ def test_tabulated_curve_periodic_linear_mean_and_staircase():
     total = np.sum(lv * np.diff(np.concatenate([bp, [1.0]])))
     assert total == pytest.approx(curve.mean, rel=1e-14)
     assert curve(0.3) == pytest.approx(5e8) and curve(1.3) == pytest.approx(5e8)
+    # Adaptive cells: the level stays within the tolerance of the curve everywhere (checked
+    # on a fine independent grid), for several tolerances; fewer cells for looser ones.
+    sizes = []
+    for tol in (1e-3, 5e-3, 2e-2):
+        bp, lv = curve.staircase(tol)
+        stair = lv[np.searchsorted(bp, fine, side='right') - 1]
+        assert np.max(np.abs(stair - ref)) <= tol * curve.mean * (1 + 1e-9)
+        assert np.sum(lv * np.diff(np.concatenate([bp, [1.0]]))) == pytest.approx(
+            curve.mean, rel=1e-13)
+        sizes.append(bp.size)
+    assert sizes[0] > sizes[1] > sizes[2]
+    # A curve flat between samples needs no cells beyond its samples and phase 0.
+    flat = tabulated_curve([0.0, 0.5], [3e8, 3e8])
+    assert flat.staircase()[0].size == 1
+    with pytest.raises(ValueError, match='tolerance'):
+        curve.staircase(0.0)
 
 
 def test_mesh_stiffness_curve_options(paper):

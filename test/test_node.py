@@ -14,8 +14,8 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from gear_twin.node import (_ArrayEncoder, _WrenchEncoder, decode_stamped_z, FLAGS,
-                            make_core, PARAMETERS, QUANTITIES, StartupError, STATS, TwinNode,
-                            window_values)
+                            make_core, PARAMETERS, QUANTITIES, StartupError, STATS,
+                            TwinExecutor, TwinNode, window_values)
 from gear_twin.params import load_gearset
 from gear_twin.resources import default_gearset_path
 from geometry_msgs.msg import TwistStamped, WrenchStamped
@@ -50,10 +50,10 @@ def gearset():
 class Ros:
     """One Context + SingleThreadedExecutor, with helpers to spin until something happens."""
 
-    def __init__(self):
+    def __init__(self, executor=SingleThreadedExecutor):
         self.context = Context()
         rclpy.init(context=self.context, domain_id=DOMAIN)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = executor(context=self.context)
         self.nodes = []
         self.helper = self.add(rclpy.create_node('test_helper', context=self.context))
 
@@ -471,7 +471,17 @@ def test_reset_service(ros, gearset):
     assert res.success and '"windows_published": 59' in res.message
 
 
-def test_several_twins_in_one_process(ros, gearset):
+@pytest.fixture(params=['single', 'twin'])
+def any_ros(request):
+    r = Ros(TwinExecutor if request.param == 'twin' else SingleThreadedExecutor)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def test_several_twins_in_one_process(any_ros, gearset):
+    ros = any_ros
     twins = {ns: ros.twin(ns, input_qos='reliable') for ns in ('rig_a', 'rig_b', 'rig_c')}
     outs = {ns: Collector(ros, ns) for ns in twins}
     stamps = start_stamp() + MS * np.arange(21)
@@ -486,6 +496,11 @@ def test_several_twins_in_one_process(ros, gearset):
                                    rtol=1e-12)
         np.testing.assert_allclose(v[:, Q['speed'], 0], 60.0 + loads[ns] / 10, rtol=1e-12)
         assert twins[ns].get_fully_qualified_name() == f'/{ns}/gear_twin'
+    # Services and parameter services still answer (TwinExecutor: through its general path).
+    res = ros.call(Trigger, '/rig_b/get_status', Trigger.Request())
+    assert res.success and '"windows_published": 20' in res.message
+    ok = twins['rig_c'].set_parameters([Parameter('output_rate', value=500.0)])[0]
+    assert ok.successful
 
 
 def test_joint_state_mode(ros, gearset):

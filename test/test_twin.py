@@ -129,9 +129,8 @@ def test_fe_basis_with_real_dynamics_slow_load_gives_static_fe_stress(gearset):
     speed = 0.5                                    # rad/s: mesh frequency 3 Hz << modes
     n = 4000
     torque = gs.rating.torque * (1.15 - 0.15 * np.cos(np.linspace(0.0, math.pi, n)))  # C1 ramp
-    # From phase 0 (a pair just entered) across the step where pair 1 leaves
-    # (eps_alpha - 1 = 0.75): the modal force steps there, which the dynamics integrate
-    # exactly (the step response of the body modes is the only non-static part).
+    # From phase 0, right at the load-share step where a pair enters (P steps there): static
+    # from the first sample, no start-up transient (P splined on the grid gave 3.7 % here).
     twin.reset(torque=torque[0], phase=0.0)
     blk = twin.advance(torque, np.full(n, speed))
     # Static FE root stress of the loaded pinion tooth under the current force and share.
