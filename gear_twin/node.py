@@ -1205,8 +1205,13 @@ def main(args=None):
     it can stop dispatching a subscription that received messages before it was attached.
     """
     argv = sys.argv if args is None else args
-    rclpy.init(args=argv)
     plain = rclpy.utilities.remove_ros_args(argv)[1:]
+    if '-h' in plain or '--help' in plain:
+        print('usage: gear_twin_node [--executor twin|single|events] [--ros-args -p NAME:=VALUE'
+              ' | --params-file FILE | -r __ns:=/NS ...]\n'
+              'Parameters, topics and services: config/twin_node.yaml and the README.')
+        return
+    rclpy.init(args=argv)
     kind = 'twin'
     if '--executor' in plain:
         i = plain.index('--executor')
