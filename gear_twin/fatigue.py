@@ -194,9 +194,14 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
         for j in range(2):
             if teeth[k, j] < 0 or teeth[k, j] >= n_teeth:
                 return -1.0              # state untouched: the caller raises
-    channels = np.empty(2 * teeth.shape[0], dtype=np.int64)
-    values = np.empty(2 * teeth.shape[0])
-    m = 0
+    # The samples go straight into the four-point states (the body of _feed, pair 0 then
+    # pair 1 of each sample), without staging (channel, value) copies.
+    cap = 2 * teeth.shape[0] + n_teeth + 2
+    out_channel = np.empty(cap, dtype=np.int64)
+    out_range = np.empty(cap)
+    out_max = np.empty(cap)
+    n = 0
+    depth_cap = stack.shape[1]
     for k in range(teeth.shape[0]):
         for j in range(2):
             x = stress[k, j]
@@ -204,15 +209,55 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
                 continue
             c = teeth[k, j]
             touched[c] = True
-            channels[m] = c
-            values[m] = x
-            m += 1
-    cap = m + n_teeth + 2
-    out_channel = np.empty(cap, dtype=np.int64)
-    out_range = np.empty(cap)
-    out_max = np.empty(cap)
-    n = _feed(channels[:m], values[:m], stack, depth, cand, direction, started, out_channel,
-              out_range, out_max)
+            if not started[c]:
+                started[c] = True
+                cand[c] = x
+                direction[c] = 0
+                continue
+            dr = direction[c]
+            if dr == 0:
+                if x != cand[c]:
+                    stack[c, 0] = cand[c]
+                    depth[c] = 1
+                    direction[c] = 1 if x > cand[c] else -1
+                    cand[c] = x
+                continue
+            dx = x - cand[c]
+            if dx * dr > 0.0:
+                cand[c] = x
+                continue
+            if dx == 0.0:
+                continue
+            if depth[c] == depth_cap:
+                a = stack[c, 0]
+                b = stack[c, 1]
+                out_channel[n] = -1 - c
+                out_range[n] = abs(a - b)
+                out_max[n] = max(a, b)
+                n += 1
+                for i in range(depth_cap - 1):
+                    stack[c, i] = stack[c, i + 1]
+                depth[c] -= 1
+            stack[c, depth[c]] = cand[c]
+            depth[c] += 1
+            direction[c] = -dr
+            cand[c] = x
+            while depth[c] >= 4:
+                kd = depth[c]
+                a = stack[c, kd - 4]
+                b = stack[c, kd - 3]
+                cc = stack[c, kd - 2]
+                dd = stack[c, kd - 1]
+                inner = abs(b - cc)
+                if inner <= abs(a - b) and inner <= abs(cc - dd):
+                    out_channel[n] = c
+                    out_range[n] = inner
+                    out_max[n] = max(b, cc)
+                    n += 1
+                    stack[c, kd - 3] = dd
+                    depth[c] = kd - 2
+                else:
+                    break
     for i in range(n):
         ch = out_channel[i]
         cnt = 1.0

@@ -252,12 +252,13 @@ class StressSamples:
     pairs: np.ndarray          # (K, 2, 2) [sample, pair j, gear g] root stress of each pair
 
 
-def estimate(tables, phase, force, modal_q=None):
+def estimate(tables, phase, force, modal_q=None, pairs_out=None):
     """
     Estimate root and contact stress for mesh phase (K,), mesh force (K,) N, modal q (K, N).
 
     Non-finite inputs give 0 stress at those samples (inputs are validated upstream; this is
-    the last guard so no NaN leaves the core).
+    the last guard so no NaN leaves the core). pairs_out: optional reused float (>= K, 2, 2)
+    C-contiguous buffer that the pairs result is written to (a view of its first K rows).
     """
     phase = np.ascontiguousarray(phase, dtype=float)
     force = np.ascontiguousarray(force, dtype=float)
@@ -273,7 +274,12 @@ def estimate(tables, phase, force, modal_q=None):
         if q.strides[1] != q.itemsize:
             q = np.ascontiguousarray(q)
     k = phase.size
-    pairs = np.empty((k, 2, 2))
+    if (pairs_out is not None and pairs_out.dtype == np.float64 and pairs_out.ndim == 3
+            and pairs_out.shape[0] >= k and pairs_out.shape[1:] == (2, 2)
+            and pairs_out.flags.c_contiguous):
+        pairs = pairs_out[:k]
+    else:
+        pairs = np.empty((k, 2, 2))
     root = np.empty((k, 2))
     hertz = np.empty(k)
     _estimate(phase, force, q, tables.phase_split, tables.n_a, tables.n_b, tables.table,

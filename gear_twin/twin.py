@@ -151,6 +151,7 @@ class Twin:
         self._quiet = None
         self._cycle = 0
         self._last = None
+        self._buffers = None
 
     # -- state ----------------------------------------------------------------------------
 
@@ -214,8 +215,10 @@ class Twin:
             raise ValueError(f'Twin.advance: speed = {speed.min():g} rad/s: allowed [0, inf)')
         phase0 = self.state.mesh_phase
         dyn = advance(self.model, self.state, torque, speed)
+        n = dyn.mesh_phase.size
+        teeth, pairs = self._scratch(n)
         stress = estimate(self.tables, dyn.mesh_phase, dyn.force_dynamic,
-                          dyn.modal_q if self.tables.n_modes else None)
+                          dyn.modal_q if self.tables.n_modes else None, pairs_out=pairs)
         # Last NaN guard on every output series, one compiled pass over all of them.
         series = [dyn.force_dynamic, dyn.mesh_frequency, dyn.force_static, dyn.dynamic_factor,
                   dyn.deflection, stress.root_pinion, stress.root_wheel, stress.contact]
@@ -227,9 +230,7 @@ class Twin:
         force = series[0]
         # Tooth indices: the pair entering at the start of mesh cycle n is tooth n mod z.
         ph = dyn.mesh_phase
-        n = ph.size
         z1, z2 = self._teeth
-        teeth = np.empty((2, n, 2), dtype=np.int64)
         self._cycle = _pair_teeth(ph, phase0, self._cycle, z1, z2, teeth[0], teeth[1])
         duration = n * self.dt
         pairs = stress.pairs
@@ -248,6 +249,18 @@ class Twin:
             life_remaining_pinion=self.fatigue[0].life_remaining(),
             life_remaining_wheel=self.fatigue[1].life_remaining(),
             warnings=warnings, low_load=dyn.low_load)
+
+    def _scratch(self, n):
+        """
+        Return reused buffers for n samples: tooth ids (2, n, 2) int64, pair stress (n, 2, 2).
+
+        Both are internal to one advance (consumed by the fatigue counters, never returned):
+        reusing them saves faulting in fresh pages every block.
+        """
+        if self._buffers is None or self._buffers[1].shape[0] < n:
+            self._buffers = (np.empty((2, n, 2), dtype=np.int64), np.empty((n, 2, 2)))
+        teeth, pairs = self._buffers
+        return teeth[:, :n], pairs
 
     def _warnings(self, speed, contact, damage):
         """Update the active conditions; return the messages of those that just began."""
@@ -338,12 +351,21 @@ def _pair_teeth(phase, phase0, cycle0, z1, z2, teeth1, teeth2):
     """
     cycle = cycle0
     prev = phase0
+    # The ids change only at a wrap: keep them as counters instead of four divisions a sample.
+    a1 = cycle % z1
+    b1 = (cycle - 1) % z1
+    a2 = cycle % z2
+    b2 = (cycle - 1) % z2
     for k in range(phase.shape[0]):
         if phase[k] < prev - 0.5:
             cycle += 1
+            b1 = a1
+            b2 = a2
+            a1 = a1 + 1 if a1 + 1 < z1 else 0
+            a2 = a2 + 1 if a2 + 1 < z2 else 0
         prev = phase[k]
-        teeth1[k, 0] = cycle % z1
-        teeth1[k, 1] = (cycle - 1) % z1
-        teeth2[k, 0] = cycle % z2
-        teeth2[k, 1] = (cycle - 1) % z2
+        teeth1[k, 0] = a1
+        teeth1[k, 1] = b1
+        teeth2[k, 0] = a2
+        teeth2[k, 1] = b2
     return cycle
