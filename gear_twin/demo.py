@@ -35,13 +35,11 @@ def _step(text):
     print(f'\n== {text}', flush=True)
 
 
-def _basis(config, out_dir, cache_dir, preset):
+def _basis(gearset, config, out_dir, cache_dir, preset):
     """Precompute (or reuse from the cache) the modal basis; return (path, ModalBasis)."""
-    from gear_twin.basis import load_basis
+    from gear_twin.basis import fe_hash, load_basis
     from gear_twin.precompute import main as precompute
 
-    gearset = load_gearset(config)
-    from gear_twin.basis import fe_hash
     path = Path(cache_dir) / f'basis_{fe_hash(gearset, preset, 2)}.npz'
     path.parent.mkdir(parents=True, exist_ok=True)
     rc = precompute(['--config', str(config), '--out', str(path), '--preset', preset])
@@ -259,7 +257,7 @@ def main(argv=None):
         return 2
 
     _step(f'1/6 modal basis of {gearset.name} (preset {args.preset}, cached by FE hash)')
-    basis_path, basis = _basis(args.config, out, args.cache_dir, args.preset)
+    basis_path, basis = _basis(gearset, args.config, out, args.cache_dir, args.preset)
 
     _step(f'2/6 drive cycle: {args.duration:g} s at {args.rate:g} Hz -> input bag')
     from gear_twin.drive import drive_cycle

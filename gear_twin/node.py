@@ -220,64 +220,16 @@ def _stats_row(out, q, m, a):
 
 
 # ---------------------------------------------------------------------------------------------
-# The twin core (gear_twin.twin.Twin; a dynamics-only adapter while twin.py is missing)
-
-class _DynamicsOnlyCore:
-    """Drive gear_twin.dynamics alone when gear_twin.twin is not available (no stress/fatigue)."""
-
-    name = 'dynamics-only (gear_twin.twin missing: no stress, fatigue or resonance)'
-
-    def __init__(self, gearset, basis=None):
-        from gear_twin import dynamics
-        self._dyn = dynamics
-        self._model = dynamics.build_model(gearset, basis)
-        self._state = dynamics.DynamicsState(self._model) \
-            if _accepts_model(dynamics.DynamicsState) else dynamics.DynamicsState()
-        self.rate = float(gearset.model.internal_rate)
-
-    @property
-    def t(self):
-        """Twin time (s)."""
-        return float(self._state.time)
-
-    def reset(self):
-        """Reset the dynamic state."""
-        self._state.reset()
-
-    def advance(self, torque, speed):
-        """Advance on the internal grid; return a TwinBlock-like namespace."""
-        from types import SimpleNamespace
-        b = self._dyn.advance(self._model, self._state, torque, speed)
-        zero = np.zeros_like(b.force_dynamic)
-        return SimpleNamespace(
-            t=b.t, torque=np.asarray(torque), speed=np.asarray(speed), mesh_phase=b.mesh_phase,
-            mesh_frequency=b.mesh_frequency, force_dynamic=b.force_dynamic,
-            force_static=b.force_static, dynamic_factor=b.dynamic_factor,
-            deflection=b.deflection, contact=b.contact, root_stress_pinion=zero,
-            root_stress_wheel=zero, contact_stress=zero, damage_pinion=0.0, damage_wheel=0.0,
-            life_remaining_pinion=math.inf, life_remaining_wheel=math.inf, warnings=())
-
-
-def _accepts_model(cls):
-    import inspect
-    try:
-        return len(inspect.signature(cls).parameters) >= 1
-    except (TypeError, ValueError):
-        return False
-
+# The twin core
 
 def make_core(gearset, basis=None, band=0.10):
-    """Return the twin core: gear_twin.twin.Twin, or the dynamics-only adapter without it."""
-    try:
-        from gear_twin.twin import Twin
-    except ImportError:
-        return _DynamicsOnlyCore(gearset, basis)
+    """Return the twin core: a gear_twin.twin.Twin (imported here: it loads the numba kernels)."""
+    from gear_twin.twin import Twin
     return Twin(gearset, basis, band=band)
 
 
 def _core_name(core):
-    return getattr(core, 'name', None) if isinstance(core, _DynamicsOnlyCore) \
-        else type(core).__module__ + '.' + type(core).__name__
+    return type(core).__module__ + '.' + type(core).__name__
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1043,9 +995,6 @@ class TwinNode(Node):
         if self._core_errors:
             level = DiagnosticStatus.ERROR
             msgs.append(f'{self._core_errors} failed core block(s), last: {self._core_error}')
-        if isinstance(self._core, _DynamicsOnlyCore):
-            level = max(level, DiagnosticStatus.WARN)
-            msgs.append(self._core.name)
         twin = DiagnosticStatus(level=level, name=f'{name}: twin', hardware_id=hw,
                                 message='; '.join(msgs) or 'ok')
         twin.values = [KeyValue(key=k, value=_fmt(v)) for k, v in (
