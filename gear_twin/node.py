@@ -32,10 +32,12 @@ import time
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from gear_twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJECT_REASONS)
+from gear_twin.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
 from gear_twin.params import config_hash, ConfigError, load_gearset
 from gear_twin.resources import default_gearset_path
+from gear_twin.windows import (FLAGS, HEADER, LIFE_CLAMP, QUANTITIES,  # noqa: F401 (API)
+                               STATS, window_values)
 from geometry_msgs.msg import TwistStamped, WrenchStamped
-import numba
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
@@ -53,25 +55,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-#: Rows of the ``window`` matrix: (name, unit).
-QUANTITIES = (
-    ('force_dynamic', 'N'), ('force_static', 'N'), ('dynamic_factor', '1'),
-    ('root_stress_pinion', 'Pa'), ('root_stress_wheel', 'Pa'), ('contact_stress', 'Pa'),
-    ('mesh_frequency', 'Hz'), ('deflection', 'm'), ('torque', 'N m'), ('speed', 'rad/s'),
-    ('damage_pinion', '1'), ('damage_wheel', '1'),
-    ('life_remaining_pinion', 's'), ('life_remaining_wheel', 's'))
-#: Columns of the ``window`` matrix: value at the window's last grid step, max, min, mean.
-STATS = ('instant', 'peak', 'min', 'mean')
-#: Header elements before the matrix (``layout.data_offset`` of them).
-HEADER = ('stamp_sec', 'stamp_nanosec', 'window_s', 'flags')
-#: Bits of the ``flags`` header element.
-FLAGS = {'torque_stale': 1, 'speed_stale': 2, 'skipped_before': 4, 'low_load': 8,
-         'contact_loss': 16}
-#: Remaining life above this (s, ~3e7 years) is published as this value (the core may say inf).
-LIFE_CLAMP = 1e15
-_SERIES = 10          # the first rows are per-sample series, the rest block scalars
-_ENCAPSULATION = b'\x00\x01\x00\x00'   # CDR little endian
-_HDR = struct.Struct('<iII')
 _NUMBER = re.compile(r'[-+]?\d+(\.\d*)?(e[-+]?\d+)?')
 _MAX_BATCH = 10000     # messages ingested per callback before the twin advances
 
@@ -81,67 +64,6 @@ class StartupError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------
-# CDR (XCDR1, little endian) of the few message types on the hot path
-
-def _cdr_string(s, offset):
-    """Return CDR bytes of a string at offset (relative to the payload start, 4-aligned)."""
-    b = s.encode() + b'\x00'
-    out = struct.pack('<I', len(b)) + b
-    return out + b'\x00' * (-(offset + len(out)) % 4)
-
-
-def decode_stamped_z(data):
-    """
-    Return (stamp_ns, frame_id bytes, z) of a WrenchStamped torque.z or TwistStamped angular.z.
-
-    Both messages are a Header followed by two Vector3; the wanted value is the sixth double.
-    """
-    if data[1] != 1:   # big-endian or XCDR2 payload: let rclpy decode it
-        return None
-    sec, nsec, n = _HDR.unpack_from(data, 4)
-    end = 16 + n
-    frame = data[16:end - 1]
-    off = 4 + ((end - 4 + 7) & ~7)
-    return sec * 1000000000 + nsec, frame, struct.unpack_from('<d', data, off + 40)[0]
-
-
-class _WrenchEncoder:
-    """Encode WrenchStamped messages with only force.x set, for one fixed frame_id."""
-
-    def __init__(self, frame_id):
-        frame = _cdr_string(frame_id, 8)
-        pad = b'\x00' * (-(8 + len(frame)) % 8)
-        self._tail = frame + pad
-        self._fmt = struct.Struct('<iI')
-
-    def encode(self, stamp_ns, fx):
-        """Return the CDR bytes for one message."""
-        sec, nsec = divmod(int(stamp_ns), 1000000000)
-        return b''.join((_ENCAPSULATION, self._fmt.pack(sec, nsec), self._tail,
-                         struct.pack('<6d', fx, 0.0, 0.0, 0.0, 0.0, 0.0)))
-
-
-class _ArrayEncoder:
-    """Encode Float64MultiArray messages of a fixed labelled layout."""
-
-    def __init__(self):
-        labels = (('quantity=' + ','.join(f'{q}[{u}]' for q, u in QUANTITIES),
-                   len(QUANTITIES), len(QUANTITIES) * len(STATS)),
-                  ('stat=' + ','.join(STATS), len(STATS), len(STATS)))
-        body = struct.pack('<I', len(labels))
-        for label, size, stride in labels:
-            body += _cdr_string(label, len(body)) + struct.pack('<II', size, stride)
-        body += struct.pack('<I', len(HEADER))
-        self.length = len(HEADER) + len(QUANTITIES) * len(STATS)
-        body += struct.pack('<I', self.length)
-        body += b'\x00' * (-len(body) % 8)
-        self._prefix = _ENCAPSULATION + body
-
-    def encode(self, values):
-        """Return the CDR bytes for one message; values: float64 array of self.length."""
-        return self._prefix + values.tobytes()
-
-
 def _qos(name, depth):
     """Return the QoSProfile for a profile name: sensor_data, reliable or system_default."""
     if name == 'sensor_data':
@@ -158,65 +80,6 @@ def _qos(name, depth):
 
 
 QOS_NAMES = ('sensor_data', 'reliable', 'system_default')
-
-
-# ---------------------------------------------------------------------------------------------
-# Window statistics (pure numpy, also used by the tests' offline reference)
-
-def window_values(block, n_windows, life_clamp=LIFE_CLAMP):
-    """
-    Return (n_windows, len(QUANTITIES), len(STATS)) statistics of a TwinBlock of whole windows.
-
-    The series rows give the last sample, max, min and mean of each window; block scalars
-    (damage, remaining life, clamped to life_clamp) are repeated in every column and window.
-    """
-    series = [np.asarray(getattr(block, q), dtype=np.float64) for q, _ in QUANTITIES[:_SERIES]]
-    n = series[0].size
-    if n_windows < 1 or n % n_windows or any(a.shape != (n,) for a in series):
-        raise ValueError(f'window_values: {n} samples per series (all 1-D, equal length) do not'
-                         f' split into {n_windows} windows')
-    out = np.empty((n_windows, len(QUANTITIES), len(STATS)))
-    _window_stats(out, n // n_windows, *series)
-    scalars = [float(getattr(block, q)) for q, _ in QUANTITIES[_SERIES:]]
-    scalars = [min(v, life_clamp) if v > 0 else v for v in scalars]
-    out[:, _SERIES:, :] = np.asarray(scalars)[None, :, None]
-    return out
-
-
-@numba.njit(cache=True)
-def _window_stats(out, m, a0, a1, a2, a3, a4, a5, a6, a7, a8, a9):
-    """Fill out[w, q, :] = (last, max, min, mean) of window w (m samples) of series q."""
-    _stats_row(out, 0, m, a0)
-    _stats_row(out, 1, m, a1)
-    _stats_row(out, 2, m, a2)
-    _stats_row(out, 3, m, a3)
-    _stats_row(out, 4, m, a4)
-    _stats_row(out, 5, m, a5)
-    _stats_row(out, 6, m, a6)
-    _stats_row(out, 7, m, a7)
-    _stats_row(out, 8, m, a8)
-    _stats_row(out, 9, m, a9)
-
-
-@numba.njit(cache=True)
-def _stats_row(out, q, m, a):
-    """Window statistics of one series (see _window_stats)."""
-    for w in range(out.shape[0]):
-        lo = w * m
-        hi = a[lo]
-        mn = a[lo]
-        total = 0.0
-        for k in range(lo, lo + m):
-            x = a[k]
-            if x > hi:
-                hi = x
-            if x < mn:
-                mn = x
-            total += x
-        out[w, q, 0] = a[lo + m - 1]
-        out[w, q, 1] = hi
-        out[w, q, 2] = mn
-        out[w, q, 3] = total / m
 
 
 # ---------------------------------------------------------------------------------------------
@@ -366,8 +229,8 @@ class TwinNode(Node):
                                start_s=time.monotonic())
         self._rated_static = self._gearset.rating.torque / self._rated_base_radius()
         self._stats_reset()
-        self._array = _ArrayEncoder()
-        self._wrench = _WrenchEncoder(p['output_frame_id'])
+        self._array = ArrayEncoder()
+        self._wrench = WrenchEncoder(p['output_frame_id'])
         self._out_buf = np.zeros(self._array.length)
         self._frame_bytes = p['input_frame_id'].encode()
         self._use_sim_time = bool(self.get_parameter('use_sim_time').value)

@@ -357,13 +357,13 @@ class _Outputs:
     """Vectorised encoders of the node's output messages, built from the node's templates."""
 
     def __init__(self, frame_id):
-        from gear_twin.node import _ArrayEncoder, _WrenchEncoder
-        wrench = _WrenchEncoder(frame_id)
+        from gear_twin.messages import ArrayEncoder, WrenchEncoder
+        wrench = WrenchEncoder(frame_id)
         self.force_template = np.frombuffer(wrench.encode(0, 0.0), np.uint8)
         body = bag.cdr_header(bag.MessageBlock.from_array('', '', [0],
                                                           self.force_template[None, :]))[1]
         self.force_x = 4 + int(body[0])
-        array = _ArrayEncoder()
+        array = ArrayEncoder()
         self.length = array.length
         self.window_template = np.frombuffer(array.encode(np.zeros(array.length)), np.uint8)
         self.values_at = len(self.window_template) - 8 * array.length
@@ -629,7 +629,7 @@ class _OutputStage:
     def __init__(self, gearset, basis, grid, n_windows, rerun_path, rerun_series_hz, errors):
         import queue
         from gear_twin.geometry import pair_geometry
-        from gear_twin.node import FLAGS, LIFE_CLAMP, QUANTITIES, STATS, window_values
+        from gear_twin.windows import FLAGS, LIFE_CLAMP, QUANTITIES, STATS, window_values
         self._flags = FLAGS
         self._clamp = LIFE_CLAMP
         self._window_values = window_values

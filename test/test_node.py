@@ -13,8 +13,8 @@ import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from gear_twin.node import (_ArrayEncoder, _WrenchEncoder, decode_stamped_z, FLAGS,
-                            make_core, PARAMETERS, QUANTITIES, StartupError, STATS,
+from gear_twin.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
+from gear_twin.node import (FLAGS, make_core, PARAMETERS, QUANTITIES, StartupError, STATS,
                             TwinExecutor, TwinNode, window_values)
 from gear_twin.params import load_gearset
 from gear_twin.resources import default_gearset_path
@@ -193,7 +193,7 @@ def offline(gs, stamps, torque, speed, steps=50):
 # ---------------------------------------------------------------------------------------------
 
 def test_cdr_encoders_match_rclpy_serialization():
-    enc = _WrenchEncoder('gear_mesh')
+    enc = WrenchEncoder('gear_mesh')
     m = WrenchStamped()
     m.header.stamp.sec, m.header.stamp.nanosec = 1_797_000_000, 123_456_789
     m.header.frame_id = 'gear_mesh'
@@ -202,7 +202,7 @@ def test_cdr_encoders_match_rclpy_serialization():
     # rclpy leaves alignment padding uninitialised: compare lengths and decoded messages.
     assert len(mine) == len(serialize_message(m))
     assert deserialize_message(mine, WrenchStamped) == m
-    arr = _ArrayEncoder()
+    arr = ArrayEncoder()
     values = np.random.default_rng(0).normal(size=arr.length)
     ref = Float64MultiArray(data=values.tolist())
     ref.layout.dim = [MultiArrayDimension(label='quantity=' + ','.join(

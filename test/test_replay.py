@@ -263,15 +263,15 @@ def test_paced_publishing_keeps_timing_and_restamps(tmp_path):
 
 
 def test_output_messages_equal_the_nodes_encoders():
-    from gear_twin.node import _ArrayEncoder, _WrenchEncoder
+    from gear_twin.messages import ArrayEncoder, WrenchEncoder
     enc = replay._Outputs('gear_mesh')
     stamps = np.array([T0, T0 + 123_456_789])
     fx = np.array([1234.5, -7.25])
     rows = enc.force(stamps, fx)
-    node_enc = _WrenchEncoder('gear_mesh')
+    node_enc = WrenchEncoder('gear_mesh')
     assert [r.tobytes() for r in rows] == [node_enc.encode(int(t), f) for t, f in zip(stamps, fx)]
     vals = np.random.default_rng(0).normal(size=(2, enc.length))
-    assert [r.tobytes() for r in enc.window(vals)] == [_ArrayEncoder().encode(v) for v in vals]
+    assert [r.tobytes() for r in enc.window(vals)] == [ArrayEncoder().encode(v) for v in vals]
     m = deserialize_message(rows[1].tobytes(), WrenchStamped)
     assert m.wrench.force.x == -7.25 and m.header.frame_id == 'gear_mesh'
 

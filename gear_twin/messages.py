@@ -1,0 +1,73 @@
+"""
+CDR (XCDR1, little endian) of the few message types on the twin's hot path.
+
+Raw subscriptions hand bytes; decoding the stamp and one double directly avoids building a
+Python message object per sample, and encoding the outputs from templates avoids it on the way
+out. The same bytes go to the bag recorder. No rclpy imports: plain bytes in and out.
+"""
+
+import struct
+
+from gear_twin.windows import HEADER, QUANTITIES, STATS
+
+_ENCAPSULATION = b'\x00\x01\x00\x00'   # CDR little endian
+_HDR = struct.Struct('<iII')
+
+
+def _cdr_string(s, offset):
+    """Return CDR bytes of a string at offset (relative to the payload start, 4-aligned)."""
+    b = s.encode() + b'\x00'
+    out = struct.pack('<I', len(b)) + b
+    return out + b'\x00' * (-(offset + len(out)) % 4)
+
+
+def decode_stamped_z(data):
+    """
+    Return (stamp_ns, frame_id bytes, z) of a WrenchStamped torque.z or TwistStamped angular.z.
+
+    Both messages are a Header followed by two Vector3; the wanted value is the sixth double.
+    """
+    if data[1] != 1:   # big-endian or XCDR2 payload: let rclpy decode it
+        return None
+    sec, nsec, n = _HDR.unpack_from(data, 4)
+    end = 16 + n
+    frame = data[16:end - 1]
+    off = 4 + ((end - 4 + 7) & ~7)
+    return sec * 1000000000 + nsec, frame, struct.unpack_from('<d', data, off + 40)[0]
+
+
+class WrenchEncoder:
+    """Encode WrenchStamped messages with only force.x set, for one fixed frame_id."""
+
+    def __init__(self, frame_id):
+        frame = _cdr_string(frame_id, 8)
+        pad = b'\x00' * (-(8 + len(frame)) % 8)
+        self._tail = frame + pad
+        self._fmt = struct.Struct('<iI')
+
+    def encode(self, stamp_ns, fx):
+        """Return the CDR bytes for one message."""
+        sec, nsec = divmod(int(stamp_ns), 1000000000)
+        return b''.join((_ENCAPSULATION, self._fmt.pack(sec, nsec), self._tail,
+                         struct.pack('<6d', fx, 0.0, 0.0, 0.0, 0.0, 0.0)))
+
+
+class ArrayEncoder:
+    """Encode Float64MultiArray messages of a fixed labelled layout."""
+
+    def __init__(self):
+        labels = (('quantity=' + ','.join(f'{q}[{u}]' for q, u in QUANTITIES),
+                   len(QUANTITIES), len(QUANTITIES) * len(STATS)),
+                  ('stat=' + ','.join(STATS), len(STATS), len(STATS)))
+        body = struct.pack('<I', len(labels))
+        for label, size, stride in labels:
+            body += _cdr_string(label, len(body)) + struct.pack('<II', size, stride)
+        body += struct.pack('<I', len(HEADER))
+        self.length = len(HEADER) + len(QUANTITIES) * len(STATS)
+        body += struct.pack('<I', self.length)
+        body += b'\x00' * (-len(body) % 8)
+        self._prefix = _ENCAPSULATION + body
+
+    def encode(self, values):
+        """Return the CDR bytes for one message; values: float64 array of self.length."""
+        return self._prefix + values.tobytes()

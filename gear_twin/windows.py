@@ -1,0 +1,84 @@
+"""
+The ``window`` table of the twin's outputs: which quantities, which statistics, how computed.
+
+One output window is ``m`` internal steps; for each quantity of :data:`QUANTITIES` the table holds
+the value at the window's last step, its max, min and mean (:data:`STATS`). Shared by the node,
+the offline replay and the tests' references. No ROS imports.
+"""
+
+import numba
+import numpy as np
+
+#: Rows of the ``window`` matrix: (name, unit).
+QUANTITIES = (
+    ('force_dynamic', 'N'), ('force_static', 'N'), ('dynamic_factor', '1'),
+    ('root_stress_pinion', 'Pa'), ('root_stress_wheel', 'Pa'), ('contact_stress', 'Pa'),
+    ('mesh_frequency', 'Hz'), ('deflection', 'm'), ('torque', 'N m'), ('speed', 'rad/s'),
+    ('damage_pinion', '1'), ('damage_wheel', '1'),
+    ('life_remaining_pinion', 's'), ('life_remaining_wheel', 's'))
+#: Columns of the ``window`` matrix: value at the window's last grid step, max, min, mean.
+STATS = ('instant', 'peak', 'min', 'mean')
+#: Header elements before the matrix (``layout.data_offset`` of them).
+HEADER = ('stamp_sec', 'stamp_nanosec', 'window_s', 'flags')
+#: Bits of the ``flags`` header element.
+FLAGS = {'torque_stale': 1, 'speed_stale': 2, 'skipped_before': 4, 'low_load': 8,
+         'contact_loss': 16}
+#: Remaining life above this (s, ~3e7 years) is published as this value (the core may say inf).
+LIFE_CLAMP = 1e15
+_SERIES = 10          # the first rows are per-sample series, the rest block scalars
+
+
+def window_values(block, n_windows, life_clamp=LIFE_CLAMP):
+    """
+    Return (n_windows, len(QUANTITIES), len(STATS)) statistics of a TwinBlock of whole windows.
+
+    The series rows give the last sample, max, min and mean of each window; block scalars
+    (damage, remaining life, clamped to life_clamp) are repeated in every column and window.
+    """
+    series = [np.asarray(getattr(block, q), dtype=np.float64) for q, _ in QUANTITIES[:_SERIES]]
+    n = series[0].size
+    if n_windows < 1 or n % n_windows or any(a.shape != (n,) for a in series):
+        raise ValueError(f'window_values: {n} samples per series (all 1-D, equal length) do not'
+                         f' split into {n_windows} windows')
+    out = np.empty((n_windows, len(QUANTITIES), len(STATS)))
+    _window_stats(out, n // n_windows, *series)
+    scalars = [float(getattr(block, q)) for q, _ in QUANTITIES[_SERIES:]]
+    scalars = [min(v, life_clamp) if v > 0 else v for v in scalars]
+    out[:, _SERIES:, :] = np.asarray(scalars)[None, :, None]
+    return out
+
+
+@numba.njit(cache=True)
+def _window_stats(out, m, a0, a1, a2, a3, a4, a5, a6, a7, a8, a9):
+    """Fill out[w, q, :] = (last, max, min, mean) of window w (m samples) of series q."""
+    _stats_row(out, 0, m, a0)
+    _stats_row(out, 1, m, a1)
+    _stats_row(out, 2, m, a2)
+    _stats_row(out, 3, m, a3)
+    _stats_row(out, 4, m, a4)
+    _stats_row(out, 5, m, a5)
+    _stats_row(out, 6, m, a6)
+    _stats_row(out, 7, m, a7)
+    _stats_row(out, 8, m, a8)
+    _stats_row(out, 9, m, a9)
+
+
+@numba.njit(cache=True)
+def _stats_row(out, q, m, a):
+    """Window statistics of one series (see _window_stats)."""
+    for w in range(out.shape[0]):
+        lo = w * m
+        hi = a[lo]
+        mn = a[lo]
+        total = 0.0
+        for k in range(lo, lo + m):
+            x = a[k]
+            if x > hi:
+                hi = x
+            if x < mn:
+                mn = x
+            total += x
+        out[w, q, 0] = a[lo + m - 1]
+        out[w, q, 1] = hi
+        out[w, q, 2] = mn
+        out[w, q, 3] = total / m
