@@ -43,12 +43,12 @@ stale when no sample was accepted for ``stale_timeout`` s of wall time (or none 
 is then held at its last value, the grid follows the live streams and the steps are flagged stale.
 """
 
-from bisect import bisect_right
 from collections import deque
 from dataclasses import dataclass
 import math
 
 from gear_twin.params import ConfigError
+import numba
 import numpy as np
 
 REJECT_REASONS = ('non_finite', 'wrong_frame', 'stamp_future', 'stamp_duplicate',
@@ -56,6 +56,7 @@ REJECT_REASONS = ('non_finite', 'wrong_frame', 'stamp_future', 'stamp_duplicate'
                   'torque_limit', 'missing_field', 'malformed', 'overflow')
 EVENTS = ('burst', 'gap', 'time_reset')
 INTERPOLATIONS = ('linear', 'hold')
+_INITIAL_CAPACITY = 4096     # samples per stream buffer before it grows
 
 
 @dataclass(frozen=True)
@@ -139,8 +140,13 @@ class StampedStream:
 
     def clear(self):
         """Drop all samples and the stamp history (counters are kept)."""
-        self._t = []
-        self._v = []
+        # Samples live in [_lo, _hi) of two numpy buffers (grown up to max_samples, compacted
+        # when full): the resampling kernel reads them without building arrays per block.
+        cap = int(min(self.config.max_samples, _INITIAL_CAPACITY))
+        self._ta = np.empty(cap, dtype=np.int64)
+        self._va = np.empty(cap)
+        self._lo = 0
+        self._hi = 0
         self.first_stamp = None
         self.last_stamp = None
         self.last_value = None
@@ -149,7 +155,7 @@ class StampedStream:
 
     def __len__(self):
         """Return the number of buffered samples."""
-        return len(self._t)
+        return self._hi - self._lo
 
     def reject(self, reason):
         """Count a rejection by reason (for checks made outside the stream) and return it."""
@@ -196,7 +202,7 @@ class StampedStream:
             reason = self.limits.negative_reason
         elif abs(value) > self.limits.abs_max:
             reason = self.limits.abs_max_reason
-        elif len(self._t) >= cfg.max_samples:
+        elif self._hi - self._lo >= cfg.max_samples:
             reason = 'overflow'
         if reason is not None:
             self.counts[reason] += 1
@@ -205,8 +211,11 @@ class StampedStream:
             self.first_stamp = stamp_ns
         elif stamp_ns - self.last_stamp > cfg.max_gap * 1e9:
             self.events['gap'] += 1
-        self._t.append(stamp_ns)
-        self._v.append(float(value))
+        if self._hi == self._ta.shape[0]:
+            self._make_room()
+        self._ta[self._hi] = stamp_ns
+        self._va[self._hi] = value
+        self._hi += 1
         self.last_stamp = stamp_ns
         self.last_value = float(value)
         self.last_receive = receive_s
@@ -219,17 +228,27 @@ class StampedStream:
         last = self.last_receive if self.last_receive is not None else since_s
         return now_s - last > self.config.stale_timeout
 
+    def _make_room(self):
+        """Compact the buffers to the front, doubling them (up to max_samples) when needed."""
+        n = self._hi - self._lo
+        cap = self._ta.shape[0]
+        if n > cap // 2:
+            cap = int(min(max(2 * cap, 16), max(self.config.max_samples, n + 1)))
+        ta, va = np.empty(cap, dtype=np.int64), np.empty(cap)
+        ta[:n] = self._ta[self._lo:self._hi]
+        va[:n] = self._va[self._lo:self._hi]
+        self._ta, self._va, self._lo, self._hi = ta, va, 0, n
+
     def samples(self, origin_ns):
         """Return (t, v) arrays: buffered stamps in s relative to origin_ns, and values."""
-        t = (np.array(self._t, dtype=np.int64) - origin_ns) * 1e-9
-        return t, np.array(self._v)
+        t = (self._ta[self._lo:self._hi] - origin_ns) * 1e-9
+        return t, self._va[self._lo:self._hi].copy()
 
     def prune(self, t_ns):
         """Drop samples older than the newest one at or before t_ns (kept for interpolation)."""
-        i = bisect_right(self._t, t_ns) - 1
+        i = int(np.searchsorted(self._ta[self._lo:self._hi], t_ns, side='right')) - 1
         if i > 0:
-            del self._t[:i]
-            del self._v[:i]
+            self._lo += i
 
 
 @dataclass(frozen=True)
@@ -335,23 +354,18 @@ class InputSync:
         """Resample the next n grid steps (n <= available) of both streams."""
         n = int(min(n, self.available(now_s)))
         n0 = self.n_done
-        k = np.arange(n0 + 1, n0 + n + 1, dtype=np.float64) / self.config.rate
         stale_t, stale_s = self.stale(now_s)
-        out = []
-        for s in self.streams:
-            ts, vs = s.samples(self.origin_ns)
-            if self.config.interpolation == 'linear':
-                out.append(np.interp(k, ts, vs))
-            else:
-                i = np.searchsorted(ts, k + 1e-12, side='right') - 1
-                out.append(vs[np.maximum(i, 0)])
+        tq, sp = np.empty(n), np.empty(n)
+        tr, sr = self.torque, self.speed
+        end = self.stamp_of(n0 + n)
+        if n > 0:
+            tr._lo, sr._lo = _resample2(
+                tr._ta, tr._va, tr._lo, tr._hi, sr._ta, sr._va, sr._lo, sr._hi, self.origin_ns,
+                n0, float(self.config.rate), self.config.interpolation == 'linear', end, tq, sp)
         self.n_done = n0 + n
-        end = self.stamp_of(self.n_done)
-        for s in self.streams:
-            s.prune(end)
         if stale_t or stale_s:
             self.stale_steps += n
-        return Resampled(n0, end, out[0], out[1], stale_t, stale_s)
+        return Resampled(n0, end, tq, sp, stale_t, stale_s)
 
     def skip(self, n):
         """Skip n grid steps without computing them (the caller counts the warning)."""
@@ -379,3 +393,59 @@ class InputSync:
     def rejected(self):
         """Return the rejection counts by reason summed over both streams."""
         return {r: self.torque.counts[r] + self.speed.counts[r] for r in REJECT_REASONS}
+
+
+@numba.njit(cache=True, nogil=True)
+def _resample_one(ta, va, lo, hi, origin_ns, n0, rate, linear, end_ns, out):
+    """
+    Resample samples [lo, hi) onto grid steps n0 + 1 .. n0 + len(out); return the pruned lo.
+
+    Bit-identical to np.interp(k / rate, (ta - origin_ns) * 1e-9, va) for linear (numpy's
+    arithmetic: slope * (x - x_j) + y_j, y_j on a node) and to the searchsorted hold rule.
+    """
+    m = hi - lo
+    j = 0
+    x0 = (ta[lo] - origin_ns) * 1e-9
+    xl = (ta[hi - 1] - origin_ns) * 1e-9
+    for i in range(out.shape[0]):
+        x = (n0 + 1 + i) / rate
+        if linear:
+            if x < x0:
+                out[i] = va[lo]
+                continue
+            if x >= xl:
+                out[i] = va[hi - 1]
+                continue
+            while j + 1 < m and (ta[lo + j + 1] - origin_ns) * 1e-9 <= x:
+                j += 1
+            xj = (ta[lo + j] - origin_ns) * 1e-9
+            if xj == x:
+                out[i] = va[lo + j]
+                continue
+            xk = (ta[lo + j + 1] - origin_ns) * 1e-9
+            slope = (va[lo + j + 1] - va[lo + j]) / (xk - xj)
+            y = slope * (x - xj) + va[lo + j]
+            if math.isnan(y):
+                y = slope * (x - xk) + va[lo + j + 1]
+                if math.isnan(y) and va[lo + j] == va[lo + j + 1]:
+                    y = va[lo + j]
+            out[i] = y
+        else:
+            xe = x + 1e-12
+            while j < m and (ta[lo + j] - origin_ns) * 1e-9 <= xe:
+                j += 1
+            out[i] = va[lo + max(j - 1, 0)]
+    # Prune: keep the newest sample at or before end_ns and everything after it.
+    k = lo
+    while k + 1 < hi and ta[k + 1] <= end_ns:
+        k += 1
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def _resample2(ta1, va1, lo1, hi1, ta2, va2, lo2, hi2, origin_ns, n0, rate, linear, end_ns,
+               out1, out2):
+    """Resample both streams (see _resample_one); return their pruned start indices."""
+    a = _resample_one(ta1, va1, lo1, hi1, origin_ns, n0, rate, linear, end_ns, out1)
+    b = _resample_one(ta2, va2, lo2, hi2, origin_ns, n0, rate, linear, end_ns, out2)
+    return a, b

@@ -20,6 +20,7 @@ no Python message object per sample on the hot path, and the same bytes go to th
 """
 
 from contextlib import ExitStack
+from functools import partial
 import json
 import math
 import os
@@ -267,6 +268,13 @@ class TwinNode(Node):
                                                    self._on_joint_state, in_qos, raw=True)]
             self._inputs = (('joint_states', 'sensor_msgs/msg/JointState'),)
         self.input_subscriptions = tuple(self._subs)
+        if p['input_mode'] == 'stamped':
+            self._poll_plan = (
+                (self._subs[0], self._sync.torque, 'torque', WrenchStamped, self._ingest_stamped),
+                (self._subs[1], self._sync.speed, 'speed', TwistStamped, self._ingest_stamped))
+        else:
+            self._poll_plan = ((self._subs[0], None, 'joint_states', JointState,
+                                self._ingest_joint_state),)
         self._topic_names = {n: self.resolve_topic_name(n) for n in
                              ('mesh_force', 'window', 'resonance', 'torque', 'speed',
                               'joint_states')}
@@ -428,6 +436,35 @@ class TwinNode(Node):
             data = taken[0]
         self._process(now)
         self._stat_compute += time.perf_counter() - t0
+
+    def poll(self):
+        """
+        Take every input message queued on the subscriptions, then advance and publish once.
+
+        What :class:`TwinExecutor` calls every tick instead of one callback per message (the
+        callbacks, for other executors, do the same through ``_drain``). Return the number of
+        messages taken.
+        """
+        t0 = time.perf_counter()
+        now = time.monotonic()
+        clock = self._clock_ns()
+        got = 0
+        for sub, stream, topic, msg_type, ingest in self._poll_plan:
+            handle = sub.handle
+            with handle:
+                for _ in range(_MAX_BATCH):
+                    taken = handle.take_message(msg_type, True)
+                    if taken is None:
+                        break
+                    data = taken[0]
+                    if self._recorder is not None:
+                        self._record(topic, data)
+                    ingest(data, stream, msg_type, now, clock)
+                    got += 1
+        if got:
+            self._process(now)
+            self._stat_compute += time.perf_counter() - t0
+        return got
 
     def _ingest_stamped(self, data, stream, msg_type, now, clock):
         try:
@@ -907,55 +944,96 @@ class TwinNode(Node):
 
 class TwinExecutor(SingleThreadedExecutor):
     """
-    SingleThreadedExecutor that waits on the TwinNodes' input subscriptions directly.
+    SingleThreadedExecutor that polls the TwinNodes' inputs on a fixed tick.
 
     rclpy's executor rebuilds its wait set from every entity of every node and dispatches one
-    callback per spin in Python: about 0.2 ms of CPU per input message here, more than the
-    twin itself and growing with the number of nodes (12 services, 2 timers... per twin). This
-    executor keeps a wait set of only the input subscriptions of its TwinNodes and hands what
-    arrives straight to their callbacks; everything else (timers, services, parameter
-    services, other nodes' subscriptions) runs through the normal executor at least every
-    general_period seconds and whenever the inputs are quiet, so services and timers are late
-    by at most general_period. Use it like SingleThreadedExecutor (spin, spin_once, add_node).
+    callback per message in Python: about 0.2 ms of CPU per input message, more than the twin
+    itself, and even a wait set of only the input subscriptions costs ~35 us per wake-up, two
+    wake-ups per millisecond at 1 kHz torque + speed. This executor sleeps ``tick`` seconds and
+    then lets every TwinNode take all its queued input at once (:meth:`TwinNode.poll`, ~0.6 us
+    per empty take), so the cost per tick is shared by every message and every twin that
+    arrived in it; inputs wait at most one tick (0.5 ms) longer than with a callback. After
+    ``idle_after`` s without input it blocks on a wait set of the input subscriptions instead,
+    so an idle twin costs nothing. Everything else (timers, services, parameter services,
+    other nodes' subscriptions) runs through the normal executor at least every
+    ``general_period`` s, so services and timers are late by at most that. Use it like
+    SingleThreadedExecutor (spin, spin_once, add_node).
     """
 
-    def __init__(self, *, context=None, general_period=0.005):
-        """Create the executor; general_period (s) bounds the delay of non-input callbacks."""
+    def __init__(self, *, context=None, general_period=0.02, tick=0.0005, idle_after=0.05):
+        """Create the executor (periods in s; see the class docstring)."""
         super().__init__(context=context)
+        for name, v in (('general_period', general_period), ('tick', tick),
+                        ('idle_after', idle_after)):
+            if not (isinstance(v, (int, float)) and 0.0 < v <= 10.0):
+                raise ValueError(f'TwinExecutor: {name} = {v!r} s: allowed (0, 10]')
         self.general_period = float(general_period)
+        self.tick = float(tick)
+        self.idle_after = float(idle_after)
         self._next_general = 0.0
+        self._next_tick = 0.0
+        self._last_input = -math.inf
         self._fast_key = None
+        self._twins = ()
         self._fast_subs = ()
         self._wait_set = None
 
     def _inputs(self):
-        subs = []
-        for node in self.get_nodes():
-            subs.extend(getattr(node, 'input_subscriptions', ()))
-        key = tuple(id(s) for s in subs)
+        nodes = self.get_nodes()
+        key = tuple(id(n) for n in nodes)
         if key != self._fast_key:
-            self._fast_key, self._fast_subs, self._wait_set = key, tuple(subs), None
-        return self._fast_subs
+            twins = []
+            subs = []
+            for node in nodes:
+                mine = tuple(getattr(node, 'input_subscriptions', ()))
+                if callable(getattr(node, 'poll', None)):
+                    twins.append(node.poll)
+                elif mine:
+                    twins.append(partial(_poll_callbacks, mine))
+                subs.extend(mine)
+            twins = tuple(twins)
+            self._fast_key, self._twins, self._fast_subs = key, twins, tuple(subs)
+            self._wait_set = None
+        return self._twins
 
     def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False):
         now = time.monotonic()
-        subs = self._inputs() if not self._is_shutdown else ()
-        if not subs or now >= self._next_general:
+        twins = self._inputs() if not self._is_shutdown else ()
+        if not twins or now >= self._next_general:
             self._next_general = now + self.general_period
-            super()._spin_once_impl(0.0 if subs else timeout_sec, wait_condition)
+            super()._spin_once_impl(0.0 if twins else timeout_sec, wait_condition)
             return
         if wait_condition():
             return
         limit = getattr(timeout_sec, 'timeout', timeout_sec)
-        wait = self._next_general - now
+        deadline = self._next_general
         if limit is not None and limit >= 0.0:
-            wait = min(wait, limit)
+            deadline = min(deadline, now + limit)
         try:
-            self._fast_wait(subs, max(wait, 0.0))
+            if now - self._last_input > self.idle_after:
+                if not self._fast_wait(max(deadline - now, 0.0)):
+                    return
+            else:
+                wake = min(self._next_tick, deadline)
+                if wake > now:
+                    time.sleep(wake - now)
+            start = time.monotonic()
+            self._next_tick = start + self.tick
+            got = 0
+            for poll in twins:
+                got += poll()
         except InvalidHandle:                 # a node was destroyed under us: rebuild
             self._fast_key = None
+            return
+        if got:
+            self._last_input = start
 
-    def _fast_wait(self, subs, wait):
+    def _fast_wait(self, wait):
+        """Block until an input subscription has data or wait s pass; return True if ready."""
+        subs = self._fast_subs
+        if not subs:
+            time.sleep(wait)
+            return False
         with ExitStack() as stack:
             for sub in subs:
                 stack.enter_context(sub.handle)
@@ -968,15 +1046,22 @@ class TwinExecutor(SingleThreadedExecutor):
             for sub in subs:
                 ws.add_subscription(sub.handle)
             ws.wait(int(wait * 1e9))
-            ready = ws.get_ready_entities('subscription')
-        if not ready:
-            return
-        for sub in subs:
-            if sub.handle.pointer in ready:
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                if taken is not None:
-                    sub.callback(taken[0])
+            return bool(ws.get_ready_entities('subscription'))
+
+
+def _poll_callbacks(subs):
+    """Take every queued message of subs and hand each to its subscription's callback."""
+    got = 0
+    for sub in subs:
+        handle = sub.handle
+        for _ in range(_MAX_BATCH):
+            with handle:
+                taken = handle.take_message(sub.msg_type, sub.raw)
+            if taken is None:
+                break
+            sub.callback(taken[0])
+            got += 1
+    return got
 
 
 def _number(name, value, rng):

@@ -238,3 +238,36 @@ def test_non_integer_step_rates_stay_on_the_grid():
     t = np.arange(1, n + 1) / 30000.0
     np.testing.assert_allclose(res.torque, t * 1e3, rtol=0, atol=1e-9)
     assert res.stamp_end == T0 + 30_000_000
+
+
+@pytest.mark.parametrize('interpolation', ['linear', 'hold'])
+def test_resampling_kernel_is_bit_identical_to_numpy_over_blocks_and_buffer_growth(
+        interpolation):
+    # The compiled resampler must reproduce np.interp (linear) and the searchsorted hold rule
+    # exactly: the offline replay resamples whole streams with numpy and promises equal outputs.
+    rng = np.random.default_rng(11)
+    tt = T0 + np.cumsum(rng.uniform(0.2e6, 1.9e6, 6000)).astype(np.int64)   # > 4096: growth
+    ts = T0 + np.cumsum(rng.uniform(0.5e6, 3.1e6, 3000)).astype(np.int64)
+    vt = rng.normal(0.0, 100.0, tt.size)
+    vs = rng.uniform(0.0, 200.0, ts.size)
+    flat = np.arange(1, tt.size, 7)
+    vt[flat] = vt[flat - 1]                  # equal neighbours (flat segments)
+    sync = _sync(interpolation=interpolation, max_samples=10 ** 5)
+    _feed(sync, 'torque', tt, vt)
+    _feed(sync, 'speed', ts, vs)
+    blocks = []
+    while sync.available(0.0):
+        blocks.append(sync.take(int(rng.integers(1, 700)), 0.0))
+    torque = np.concatenate([b.torque for b in blocks])
+    speed = np.concatenate([b.speed for b in blocks])
+    origin = -(-max(tt[0], ts[0]) // 20000) * 20000
+    k = np.arange(1, torque.size + 1, dtype=np.float64) / RATE
+    t_t, t_s = (tt - origin) * 1e-9, (ts - origin) * 1e-9
+    if interpolation == 'linear':
+        ref_t, ref_s = np.interp(k, t_t, vt), np.interp(k, t_s, vs)
+    else:
+        ref_t = vt[np.maximum(np.searchsorted(t_t, k + 1e-12, side='right') - 1, 0)]
+        ref_s = vs[np.maximum(np.searchsorted(t_s, k + 1e-12, side='right') - 1, 0)]
+    assert torque.size == (min(tt[-1], ts[-1]) - origin) // 20000
+    np.testing.assert_array_equal(torque, ref_t)
+    np.testing.assert_array_equal(speed, ref_s)
