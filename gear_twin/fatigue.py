@@ -326,15 +326,19 @@ class RainflowCounter:
                              f'{capacity}: need >= 1 and >= 8')
         self.n_channels = int(n_channels)
         self._stack = np.zeros((self.n_channels, int(capacity)))
-        self.reset()
-
-    def reset(self):
-        """Forget all samples and residues."""
-        self._stack[:] = 0.0
         self._depth = np.zeros(self.n_channels, dtype=np.int64)
         self._cand = np.zeros(self.n_channels)
         self._dir = np.zeros(self.n_channels, dtype=np.int64)
         self._started = np.zeros(self.n_channels, dtype=np.bool_)
+        self.reset()
+
+    def reset(self):
+        """Forget all samples and residues (in place: the state arrays keep their identity)."""
+        self._stack[:] = 0.0
+        self._depth[:] = 0
+        self._cand[:] = 0.0
+        self._dir[:] = 0
+        self._started[:] = False
 
     def feed(self, channels, values):
         """Count samples; return (channel, range, max, count) of the cycles they close."""
@@ -401,19 +405,29 @@ class ToothDamage:
         self.curve = curve
         self.time_constant = float(time_constant)
         self._counter = RainflowCounter(self.teeth)
-        self.reset()
-
-    def reset(self):
-        """Zero damage and counters."""
-        self._counter.reset()
-        # Every tooth starts unloaded: its history begins at 0 stress.
-        self._counter.feed(np.arange(self.teeth), np.zeros(self.teeth))
         self.closed = np.zeros(self.teeth)    # damage of closed cycles per tooth
         self.cycles = np.zeros(self.teeth)    # closed cycles counted per tooth
         self._residue = np.zeros(self.teeth)  # half-cycle damage of each open residue
         self._touched = np.zeros(self.teeth, dtype=np.bool_)
+        self._sn = np.zeros(5)
+        self.reset()
+
+    def reset(self):
+        """
+        Zero damage and counters.
+
+        In place: the state arrays keep their identity (Twin.advance_windows's compiled
+        workspace refers to them).
+        """
+        self._counter.reset()
+        # Every tooth starts unloaded: its history begins at 0 stress.
+        self._counter.feed(np.arange(self.teeth), np.zeros(self.teeth))
+        self.closed[:] = 0.0
+        self.cycles[:] = 0.0
+        self._residue[:] = 0.0
+        self._touched[:] = False
         c = self.curve
-        self._sn = np.array([c.s_knee, c.n_knee, c.k1, c.k2, c.s_static], dtype=float)
+        self._sn[:] = (c.s_knee, c.n_knee, c.k1, c.k2, c.s_static)
         self._rate = 0.0
         self._last_damage = 0.0
 

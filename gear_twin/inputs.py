@@ -395,6 +395,12 @@ class InputSync:
         return {r: self.torque.counts[r] + self.speed.counts[r] for r in REJECT_REASONS}
 
 
+def warm_up():
+    """Load (or compile) the resampling kernel now rather than on the first block of input."""
+    ta, va, out = np.array([0, 10 ** 6], dtype=np.int64), np.zeros(2), np.empty(1)
+    _resample2(ta, va, 0, 2, ta, va, 0, 2, 0, 0, 1000.0, True, 10 ** 6, out, out)
+
+
 @numba.njit(cache=True, nogil=True)
 def _resample_one(ta, va, lo, hi, origin_ns, n0, rate, linear, end_ns, out):
     """

@@ -32,7 +32,8 @@ import time
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from gear_twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJECT_REASONS)
+from gear_twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJECT_REASONS,
+                              warm_up as warm_up_inputs)
 from gear_twin.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
 from gear_twin.params import config_hash, ConfigError, load_gearset
 from gear_twin.resources import default_gearset_path
@@ -58,6 +59,9 @@ from std_srvs.srv import SetBool, Trigger
 
 _NUMBER = re.compile(r'[-+]?\d+(\.\d*)?(e[-+]?\d+)?')
 _MAX_BATCH = 10000     # messages ingested per callback before the twin advances
+_STALE_TORQUE, _STALE_SPEED = FLAGS['torque_stale'], FLAGS['speed_stale']
+_LOW_LOAD, _CONTACT_LOSS = FLAGS['low_load'], FLAGS['contact_loss']
+_SKIPPED_BEFORE = FLAGS['skipped_before']
 
 
 class StartupError(RuntimeError):
@@ -193,7 +197,11 @@ class TwinNode(Node):
         start = time.perf_counter()
         rating = self._gearset.rating
         try:
-            self._core.advance(np.full(steps, rating.torque), np.full(steps, rating.speed))
+            warm_up_inputs()
+            tq, sp = np.full(steps, rating.torque), np.full(steps, rating.speed)
+            window_values(self._core.advance(tq, sp), 1)
+            if self._fast:
+                self._core.advance_windows(tq, sp, steps)
             self._core.reset()
         except (ValueError, RuntimeError) as exc:
             raise StartupError(f'the twin core failed its start-up run: {exc}') from None
@@ -218,6 +226,7 @@ class TwinNode(Node):
                                ' gear_twin.dynamics are missing or broken') from None
         except (ConfigError, ValueError) as exc:
             raise StartupError(f'cannot build the twin: {exc}') from None
+        self._fast = callable(getattr(self._core, 'advance_windows', None))
         self._warm_up()
         self._rate = float(self._gearset.model.internal_rate)
         try:
@@ -538,11 +547,25 @@ class TwinNode(Node):
 
     def _advance(self, res, n_windows):
         self._stat_steps += len(res.torque)
+        m = self._window
+        block = None
         try:
             t0 = time.perf_counter()
-            block = self._core.advance(res.torque, res.speed)
-            self._stat_core += time.perf_counter() - t0
-            vals = window_values(block, n_windows)
+            if self._fast and self._viewer is None:
+                win = self._core.advance_windows(res.torque, res.speed, m)
+                vals, low, loss, new_warnings = (win.values, win.low_load, win.contact_loss,
+                                                 win.warnings)
+                self._stat_core += time.perf_counter() - t0
+            else:
+                block = self._core.advance(res.torque, res.speed)
+                self._stat_core += time.perf_counter() - t0
+                vals = window_values(block, n_windows)
+                low_load = getattr(block, 'low_load', None)
+                if low_load is None:
+                    low_load = np.abs(np.asarray(block.force_static)) < 0.01 * self._rated_static
+                low = np.asarray(low_load).reshape(n_windows, m).any(axis=1)
+                loss = (np.asarray(block.contact).reshape(n_windows, m) != 1).any(axis=1)
+                new_warnings = getattr(block, 'warnings', ())
             ok = bool(np.isfinite(vals).all())
             problem = 'non-finite values'
         except Exception as exc:   # noqa: B902 -- a core failure must not stop the node
@@ -554,48 +577,50 @@ class TwinNode(Node):
                                     ' not published', throttle_duration_sec=1.0)
             self._core.reset()
             return
-        m = self._window
         flags = 0
         if res.stale_torque:
-            flags |= FLAGS['torque_stale']
+            flags |= _STALE_TORQUE
         if res.stale_speed:
-            flags |= FLAGS['speed_stale']
-        low_load = getattr(block, 'low_load', None)
-        if low_load is None:
-            low_load = np.abs(np.asarray(block.force_static)) < 0.01 * self._rated_static
-        low = np.asarray(low_load).reshape(n_windows, m).any(axis=1)
-        contact = np.asarray(block.contact).reshape(n_windows, m)
-        loss = (contact != 1).any(axis=1)
+            flags |= _STALE_SPEED
         buf = self._out_buf
         buf[2] = m / self._rate
+        pub_force = self._pub_force.handle.publish_raw
+        pub_window = self._pub_window.handle.publish_raw
+        wrench, array = self._wrench.encode, self._array.encode
+        sync = self._sync
+        recording = self._recorder is not None
         for w in range(n_windows):
-            stamp = self._sync.stamp_of(res.n0 + (w + 1) * m)
-            f = flags | (FLAGS['low_load'] if low[w] else 0) | \
-                (FLAGS['contact_loss'] if loss[w] else 0)
+            stamp = sync.stamp_of(res.n0 + (w + 1) * m)
+            f = flags
+            if low[w]:
+                f |= _LOW_LOAD
+            if loss[w]:
+                f |= _CONTACT_LOSS
             if self._skipped_pending:
-                f |= FLAGS['skipped_before']
+                f |= _SKIPPED_BEFORE
                 self._skipped_pending = False
             sec, nsec = divmod(stamp, 1000000000)
             buf[0] = sec
             buf[1] = nsec
             buf[3] = f
-            buf[4:] = vals[w].ravel()
-            b_force = self._wrench.encode(stamp, vals[w, 0, 0])
-            b_window = self._array.encode(buf)
-            self._pub_force.publish(b_force)
-            self._pub_window.publish(b_window)
-            if self._recorder is not None:
+            row = vals[w]
+            buf[4:] = row.reshape(-1)
+            b_force = wrench(stamp, float(row[0, 0]))
+            b_window = array(buf)
+            with self._pub_force.handle, self._pub_window.handle:
+                pub_force(b_force)
+                pub_window(b_window)
+            if recording:
                 self._record('mesh_force', b_force)
                 self._record('window', b_window)
         self._windows_out += n_windows
-        if self._viewer is not None:
+        if self._viewer is not None and block is not None:
             try:
                 self._viewer.log_block(block, stamp_end_ns=int(stamp))
             except Exception as exc:   # noqa: B902 -- the viewer must never stop the twin
                 self._viewer_error = f'rerun logging failed: {exc}'
                 self._viewer = None
-        warnings = tuple(getattr(self._core, 'active_warnings', None)
-                         or getattr(block, 'warnings', ()) or ())
+        warnings = tuple(getattr(self._core, 'active_warnings', None) or new_warnings or ())
         if warnings != self._last_warnings:
             # The texts carry live numbers (rpm, %): republish a changed text at most once a
             # second, a new or cleared condition at once.
