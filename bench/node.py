@@ -35,15 +35,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 MS = 1_000_000
 EXECUTOR = ['twin']    # executor of the twins: 'twin' (gear_twin.node.TwinExecutor) or 'single'
+THREADS = [1]          # TwinExecutor threads for the many-twins trial (--threads)
 
 
-def twin_executor(ctx):
-    """Return the executor the twins run under (--executor)."""
+def twin_executor(ctx, threads=1):
+    """Return the executor the twins run under (--executor, threads for TwinExecutor)."""
     from rclpy.executors import SingleThreadedExecutor
     from gear_twin.node import TwinExecutor
     if EXECUTOR[0] == 'single':
         return SingleThreadedExecutor(context=ctx)
-    return TwinExecutor(context=ctx)
+    return TwinExecutor(context=ctx, threads=threads)
 
 
 def synthetic_basis(gs, n_modes=20, n_s=21, n_p=200, n_v=64):
@@ -165,6 +166,7 @@ def spin_thread(executor):
     def halt():
         stop.set()
         th.join(timeout=2.0)
+        executor.shutdown()
     return halt
 
 
@@ -357,7 +359,7 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
     twins = [TwinNode(context=ctx, namespace=f'{prefix}{i}', parameter_overrides=[
         Parameter('basis_file', value=basis_file), Parameter('diagnostics_period', value=60.0),
         Parameter('compute_block', value=float(block))]) for i in range(n)]
-    ex = twin_executor(ctx)
+    ex = twin_executor(ctx, THREADS[0])
     for t in twins:
         ex.add_node(t)
     halt = spin_thread(ex)
@@ -384,7 +386,8 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
 
 def search(ctx, basis_file, opts, env, block, label):
     """Return the largest number of twins that keeps real time (doubling, then bisection)."""
-    print(f'twins in one process at 1 kHz input each ({label}):', flush=True)
+    print(f'twins in one process at 1 kHz input each ({label}, {THREADS[0]} polling'
+          f' thread(s)):', flush=True)
     good, bad, n, trial = 0, None, 1, 0
     while n <= opts.max_twins:
         trial += 1
@@ -416,8 +419,11 @@ def main():
                     ' (rclpy SingleThreadedExecutor)')
     ap.add_argument('--async-publish', action='store_true',
                     help="Fast DDS's asynchronous publication mode (measured: higher latency)")
+    ap.add_argument('--threads', type=int, default=2,
+                    help='TwinExecutor threads in the many-twins trial (default 2: both cores)')
     opts = ap.parse_args()
     EXECUTOR[0] = opts.executor
+    THREADS[0] = opts.threads
     if opts.empty_sub:
         empty_subscriber(opts.prefix, opts.executor)
         return

@@ -19,6 +19,7 @@ Messages are decoded from and encoded to CDR bytes directly (raw subscriptions, 
 no Python message object per sample on the hot path, and the same bytes go to the bag recorder.
 """
 
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from functools import partial
 import json
@@ -982,16 +983,24 @@ class TwinExecutor(SingleThreadedExecutor):
     so an idle twin costs nothing. Everything else (timers, services, parameter services,
     other nodes' subscriptions) runs through the normal executor at least every
     ``general_period`` s, so services and timers are late by at most that. Use it like
-    SingleThreadedExecutor (spin, spin_once, add_node).
+    SingleThreadedExecutor (spin, spin_once, add_node). With ``threads`` > 1 the twins are
+    polled in that many groups on as many threads: the Python parts still take turns on the GIL,
+    the compiled kernels (resampling, dynamics) run side by side.
     """
 
-    def __init__(self, *, context=None, general_period=0.02, tick=0.0005, idle_after=0.05):
-        """Create the executor (periods in s; see the class docstring)."""
+    def __init__(self, *, context=None, general_period=0.02, tick=0.0005, idle_after=0.05,
+                 threads=1):
+        """Create the executor (periods in s, threads polling the twins; see the class doc)."""
         super().__init__(context=context)
         for name, v in (('general_period', general_period), ('tick', tick),
                         ('idle_after', idle_after)):
             if not (isinstance(v, (int, float)) and 0.0 < v <= 10.0):
                 raise ValueError(f'TwinExecutor: {name} = {v!r} s: allowed (0, 10]')
+        if not (isinstance(threads, int) and 1 <= threads <= 64):
+            raise ValueError(f'TwinExecutor: threads = {threads!r}: allowed 1 .. 64')
+        self.threads = threads
+        self._pool = None
+        self._groups = ()
         self.general_period = float(general_period)
         self.tick = float(tick)
         self.idle_after = float(idle_after)
@@ -1017,6 +1026,8 @@ class TwinExecutor(SingleThreadedExecutor):
                     twins.append(partial(_poll_callbacks, mine))
                 subs.extend(mine)
             twins = tuple(twins)
+            k = min(self.threads, len(twins))
+            self._groups = tuple(twins[i::k] for i in range(k)) if k > 1 else ()
             self._fast_key, self._twins, self._fast_subs = key, twins, tuple(subs)
             self._wait_set = None
         return self._twins
@@ -1044,14 +1055,32 @@ class TwinExecutor(SingleThreadedExecutor):
                     time.sleep(wake - now)
             start = time.monotonic()
             self._next_tick = start + self.tick
-            got = 0
-            for poll in twins:
-                got += poll()
+            if self._groups:
+                got = self._poll_threads()
+            else:
+                got = _poll_all(twins)
         except InvalidHandle:                 # a node was destroyed under us: rebuild
             self._fast_key = None
             return
         if got:
             self._last_input = start
+
+    def _poll_threads(self):
+        """Poll the twin groups on self.threads threads (compiled kernels release the GIL)."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix='twin_poll')
+        futures = [self._pool.submit(_poll_all, g) for g in self._groups[1:]]
+        got = _poll_all(self._groups[0])
+        for f in futures:
+            got += f.result()
+        return got
+
+    def shutdown(self, timeout_sec=None):
+        """Shut the executor down (and its polling threads)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        return super().shutdown(timeout_sec)
 
     def _fast_wait(self, wait):
         """Block until an input subscription has data or wait s pass; return True if ready."""
@@ -1072,6 +1101,14 @@ class TwinExecutor(SingleThreadedExecutor):
                 ws.add_subscription(sub.handle)
             ws.wait(int(wait * 1e9))
             return bool(ws.get_ready_entities('subscription'))
+
+
+def _poll_all(polls):
+    """Call every poll function; return the number of messages they took."""
+    got = 0
+    for poll in polls:
+        got += poll()
+    return got
 
 
 def _poll_callbacks(subs):

@@ -601,3 +601,61 @@ def test_rerun_recording_matches_the_published_force(ros, tmp_path, gearset):
     np.testing.assert_allclose(v[i], pub_f, rtol=1e-12, atol=0.0)
     # An independent level check: the mean dynamic force is near T1 / r_b1 (within 10 %).
     assert abs(v.mean() / (torque.mean() / rb1(gearset)) - 1.0) < 0.1
+
+
+def test_resonance_topic_reports_the_mesh_mode_and_clears(ros, gearset):
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from gear_twin.resonance import mesh_mode_frequency
+    from rclpy.qos import DurabilityPolicy
+    # Independent reference: the mesh mode f_m = sqrt(c_gamma / m_e) / 2 pi; harmonic 1 of the
+    # mesh frequency z1 n / 2 pi meets it at n = 2 pi f_m / z1 (rad/s). Run 2 % below it.
+    f_m = mesh_mode_frequency(gearset)
+    w_res = 2.0 * math.pi * f_m / gearset.pinion.teeth
+    n = 81
+    t0 = start_stamp()
+    stamps = t0 + MS * np.arange(n)
+    speed = np.where(np.arange(n) < 40, 0.98 * w_res, 0.5 * w_res)
+    got = []
+    latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    ros.helper.create_subscription(DiagnosticArray, 't_res/resonance', got.append, latched)
+    ros.twin('t_res', input_qos='reliable', max_future=0.0)
+    out = Collector(ros, 't_res')
+    Driver(ros, 't_res', stamps, np.full(n, 85.0), speed)
+    assert ros.spin_until(lambda: len(out.windows) >= n - 1 and len(got) >= 2)
+    warn = [m for m in got if m.status and m.status[0].level == DiagnosticStatus.WARN]
+    assert warn, [m.status[0].message for m in got if m.status]
+    texts = [s.message for s in warn[0].status]
+    mesh = [t for t in texts if 'mesh mode' in t and '1 x mesh frequency' in t]
+    assert len(mesh) == 1, texts
+    # '1 x mesh frequency = F Hz is -2.0 % from mesh mode (f_m Hz) at N rpm'
+    f_z = 0.98 * w_res * gearset.pinion.teeth / (2.0 * math.pi)
+    assert f'= {f_z:.1f} Hz' in mesh[0] and '-2.0 %' in mesh[0] and f'({f_m:.1f} Hz)' in mesh[0]
+    assert f'at {0.98 * w_res * 30.0 / math.pi:.0f} rpm' in mesh[0]
+    assert warn[0].status[0].hardware_id == gearset.name
+    # At half the speed no harmonic 1..4 is within 10 % of the mesh mode (2 x 0.5 = 1.0 is!):
+    # the cleared message follows, or harmonic 2 replaces harmonic 1.
+    last = got[-1].status
+    assert all('1 x mesh frequency' not in s.message for s in last)
+    assert any('2 x mesh frequency' in s.message for s in last) or \
+        last[0].level == DiagnosticStatus.OK
+
+
+def test_basis_of_another_gear_set_is_refused_at_startup(ros, tmp_path):
+    from gear_twin.basis import save_basis
+    from test_basis import _synthetic
+    other_yaml = tmp_path / 'other.yaml'
+    text = Path(default_gearset_path()).read_text().replace('n_modes: 20', 'n_modes: 3')
+    other_yaml.write_text(text.replace('teeth: 38', 'teeth: 37'))
+    own_yaml = tmp_path / 'own.yaml'
+    own_yaml.write_text(text)
+    other = load_gearset(str(other_yaml))
+    path = tmp_path / 'other_basis.npz'
+    save_basis(str(path), _synthetic(other))
+    with pytest.raises(StartupError) as info:
+        ros.twin('bad_basis', basis_file=str(path), gearset_config=str(own_yaml))
+    msg = str(info.value)
+    assert str(path) in msg and 'gear_twin_precompute' in msg and 'hash' in msg
+    # The same file is accepted with the gear set it was built for.
+    twin = ros.twin('good_basis', basis_file=str(path), gearset_config=str(other_yaml))
+    assert twin.status()['basis_file'] == str(path)
