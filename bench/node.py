@@ -343,9 +343,17 @@ def feeder(n, prefix, duration, start_ns):
             p.pt.get_subscription_count() and p.ps.get_subscription_count() for p in probes):
         time.sleep(0.05)
 
+    handles = [(p.pt.handle, p.ps.handle) for p in probes]
+
     def step(k, stamp):
-        for p in probes:
-            p.send(enc, stamp, rated.torque, rated.speed)
+        # Same sample for every twin: encode once, publish the bytes (the feeder shares the
+        # two cores with the twins: keep its own cost down).
+        bt = enc.encode(stamp, rated.torque)
+        bs = enc.encode(stamp, rated.speed)
+        for ht, hs in handles:
+            with ht, hs:
+                ht.publish_raw(bt)
+                hs.publish_raw(bs)
     pace(duration, 1000.0, step)
     node.destroy_node()
     rclpy.shutdown()

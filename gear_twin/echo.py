@@ -10,6 +10,8 @@ text followed by ``---``. ``--field a.b`` prints one field, ``--once``/``--count
 
 import argparse
 import importlib
+import json
+import math
 import sys
 import time
 
@@ -41,7 +43,8 @@ def to_lines(msg, indent=0):
         elif isinstance(value, (list, tuple)) and value and _is_msg(value[0]):
             lines.append(f'{pad}{name}:')
             for item in value:
-                sub = to_lines(item, indent + 2)
+                # YAML block sequence: '- ' then the item's fields aligned after the dash.
+                sub = to_lines(item, indent + 1) or [f'{pad}  {{}}']
                 sub[0] = f'{pad}- ' + sub[0].lstrip()
                 lines.extend(sub)
         else:
@@ -50,15 +53,49 @@ def to_lines(msg, indent=0):
 
 
 def _scalar(value):
+    if isinstance(value, (bytes, bytearray)):     # rclpy gives 'byte' fields as bytes
+        return str(value[0]) if len(value) == 1 else _scalar(list(value))
     if isinstance(value, str):
-        return repr(value) if value == '' or value.strip() != value else value
+        return _yaml_string(value)
     if isinstance(value, float):
-        return repr(value)
+        return _yaml_float(value)
     if hasattr(value, 'tolist'):
         value = value.tolist()
     if isinstance(value, (list, tuple)):
         return '[' + ', '.join(_scalar(v) for v in value) + ']'
     return str(value)
+
+
+_PLAIN_WORDS = frozenset(('true', 'false', 'yes', 'no', 'on', 'off', 'null', 'y', 'n', '~'))
+
+
+def _yaml_string(value):
+    """Return value as a YAML scalar: plain when that reads back as this string, else quoted."""
+    plain = (value and value.strip() == value and value.lower() not in _PLAIN_WORDS
+             and not any(c in value for c in ':#{}[],&*!|>\'"%@`\\')
+             and value[0] not in '-?' and value.isprintable() and not _numeric(value))
+    return value if plain else json.dumps(value)
+
+
+def _numeric(text):
+    try:
+        float(text)
+    except ValueError:
+        return text.startswith('0x') or text.startswith('0o')
+    return True
+
+
+def _yaml_float(value):
+    """Return the float as YAML 1.1 reads it back exactly (1.0e-300, .inf, .nan)."""
+    if math.isnan(value):
+        return '.nan'
+    if math.isinf(value):
+        return '.inf' if value > 0 else '-.inf'
+    text = repr(value)
+    mant, e, exp = text.partition('e')
+    if e and '.' not in mant:
+        text = f'{mant}.0e{exp}'
+    return text
 
 
 def flatten(msg, prefix=''):
