@@ -251,6 +251,7 @@ class TwinNode(Node):
         self._last_keys = ()
         self._last_resonance_ns = 0
         self._skipped_pending = False
+        self._publish_errors = 0
 
         out_qos = _qos('reliable', p['output_qos_depth'])
         self._out_qos = out_qos
@@ -476,6 +477,27 @@ class TwinNode(Node):
             self._stat_compute += time.perf_counter() - t0
         return got
 
+    def drain(self):
+        """
+        Take and process every input still queued, flushing the last partial block.
+
+        For shutdown (gear_twin_node calls it after SIGTERM/SIGINT, before destroy_node): input
+        that DDS delivered but no callback took yet is still recorded and computed. Outputs
+        are published while the context is valid. Return the number of messages taken.
+        """
+        try:
+            got = self.poll()
+            now = time.monotonic()
+            for _ in range(100000):     # _process advances at most max_steps per call
+                before = self._sync.n_done
+                self._process(now, flush=True)
+                if self._sync.n_done == before:
+                    break
+        except (InvalidHandle, RCLError) as exc:
+            self.get_logger().warning(f'drain at shutdown stopped: {_first_line(exc)}')
+            return 0
+        return got
+
     def _ingest_stamped(self, data, stream, msg_type, now, clock):
         try:
             d = decode_stamped_z(data)
@@ -608,9 +630,12 @@ class TwinNode(Node):
             buf[4:] = row.reshape(-1)
             b_force = wrench(stamp, float(row[0, 0]))
             b_window = array(buf)
-            with self._pub_force.handle, self._pub_window.handle:
-                pub_force(b_force)
-                pub_window(b_window)
+            try:
+                with self._pub_force.handle, self._pub_window.handle:
+                    pub_force(b_force)
+                    pub_window(b_window)
+            except (InvalidHandle, RCLError):     # shut down under us: still record it
+                self._publish_errors += 1
             if recording:
                 self._record('mesh_force', b_force)
                 self._record('window', b_window)
@@ -861,6 +886,7 @@ class TwinNode(Node):
                            **sync.events),
             'skipped_s': sync.skipped_steps / self._rate,
             'windows_published': self._windows_out,
+            'publish_errors': self._publish_errors,
             'compute_s_per_s': self._stat_compute / span,
             'core_s_per_s': self._stat_core / span,
             'real_time_factor': self._stat_steps / self._rate / span,
@@ -1206,6 +1232,7 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        node.drain()     # what DDS still holds: recorded and computed, not dropped
         node.destroy_node()
         rclpy.try_shutdown()
 

@@ -333,3 +333,41 @@ def test_unwritable_bag_is_an_error_in_diagnostics_and_the_twin_runs(tmp_path):
         node.destroy_node()
         helper.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+def test_drain_records_and_computes_what_is_still_queued_at_shutdown(tmp_path):
+    # What gear_twin_node does after SIGTERM: the context is already shut down, the messages
+    # DDS delivered but nobody took are still taken, recorded and advanced (none lost).
+    from gear_twin.node import TwinNode
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN + 3)
+    out = tmp_path / 'drained'
+    node = TwinNode(context=ctx, namespace=NS, parameter_overrides=[
+        Parameter('record', value=True), Parameter('record_dir', value=str(out)),
+        Parameter('input_qos', value='reliable'), Parameter('input_qos_depth', value=1000),
+        Parameter('max_future', value=0.0)])
+    helper = rclpy.create_node('helper', context=ctx)
+    pubs = {k: helper.create_publisher(WrenchStamped if k == 'torque' else TwistStamped,
+                                       f'{NS}/{k}', RELIABLE) for k in ('torque', 'speed')}
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end and min(p.get_subscription_count() for p in pubs.values()) < 1:
+        time.sleep(0.01)
+    n = 300
+    t0 = (time.time_ns() // 1_000_000) * 1_000_000
+    for i in range(n):            # nobody spins: everything stays queued in DDS
+        pubs['torque'].publish(_msg('torque', t0 + i * 1_000_000, 89.5))
+        pubs['speed'].publish(_msg('speed', t0 + i * 1_000_000, 83.78))
+    time.sleep(0.3)
+    rclpy.shutdown(context=ctx)
+    try:
+        assert node.drain() == 2 * n
+        st = node.status()
+        assert st['windows_published'] == n - 1      # every whole window was computed
+    finally:
+        node.destroy_node()
+        helper.destroy_node()
+    counts = {}
+    for topic, _, _, _ in bag.read_messages(out):
+        counts[topic] = counts.get(topic, 0) + 1
+    assert counts[f'{NS}/torque'] == n and counts[f'{NS}/speed'] == n
+    assert counts[f'{NS}/window'] == n - 1 and counts[f'{NS}/mesh_force'] == n - 1
