@@ -328,20 +328,31 @@ class InputSync:
 
     def covered_steps(self, now_s):
         """Return the grid index up to which every live stream has data (0 before the origin)."""
-        if not self._ensure_origin():
+        if self.origin_ns is None and not self._ensure_origin():
             return 0
-        stale = self.stale(now_s)
-        live = [s.last_stamp for s, st in zip(self.streams, stale) if not st]
-        if not live:
+        # Called for every input batch: the two streams inline, no lists.
+        tr, sp = self.torque, self.speed
+        timeout = self.config.stale_timeout
+        start = self._start_s
+        t_live = now_s - (tr.last_receive if tr.last_receive is not None else start) <= timeout
+        s_live = now_s - (sp.last_receive if sp.last_receive is not None else start) <= timeout
+        if t_live and s_live:
+            newest = min(tr.last_stamp, sp.last_stamp)
+        elif t_live:
+            newest = tr.last_stamp
+        elif s_live:
+            newest = sp.last_stamp
+        else:
             return self.n_done
-        dt = min(live) - self.origin_ns
+        dt = newest - self.origin_ns
         if self._step_ns is not None:
             return dt // self._step_ns
         return int(math.floor(dt * self.config.rate * 1e-9 + 1e-9))
 
     def available(self, now_s):
         """Return how many new grid steps can be taken at wall time now_s."""
-        return max(0, self.covered_steps(now_s) - self.n_done)
+        n = self.covered_steps(now_s) - self.n_done
+        return n if n > 0 else 0
 
     def lag(self):
         """Return the newest input stamp minus the stamp of the last step taken (s), or 0."""

@@ -551,7 +551,7 @@ class TwinNode(Node):
         avail = sync.available(now)
         if avail < m or (avail < self._min_block and not flush):
             return
-        lag = sync.lag()
+        lag = sync.lag() if avail > 2 * m else 0.0     # only worth a skip when behind
         if lag > self._p['max_lag'] and avail > 2 * m:
             skip = ((avail - m) // m) * m
             sync.skip(skip)
