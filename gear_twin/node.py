@@ -1180,35 +1180,54 @@ def _first_line(exc):
     return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
+def _main_parser():
+    import argparse
+    p = argparse.ArgumentParser(
+        prog='gear_twin_node', description='Run gear_twin twin node(s): torque and speed in, mesh'
+        ' force and stress out. ROS arguments follow --ros-args (-p NAME:=VALUE, --params-file'
+        ' FILE, -r __ns:=/NS); parameters, topics and services: config/twin_node.yaml and the'
+        ' README.')
+    p.add_argument('--executor', choices=('twin', 'single', 'events'), default='twin',
+                   help='twin (default): TwinExecutor, polling the inputs on a 0.5 ms tick;'
+                   " single: rclpy's SingleThreadedExecutor with batched input callbacks;"
+                   ' events: rclpy.experimental.EventsExecutor (in rclpy 7.1.6 it can stop'
+                   ' dispatching a subscription that received messages before it was attached)')
+    p.add_argument('--namespaces', default='',
+                   help='comma-separated namespaces: one twin per namespace in this process'
+                   ' (e.g. /rig1,/rig2; parameters from --ros-args apply to all, a params file'
+                   ' can address each as /rig1/gear_twin); default: one twin, namespace from'
+                   ' -r __ns:=')
+    p.add_argument('--threads', type=int, default=1,
+                   help='TwinExecutor threads polling the twins (several twins: up to the'
+                   ' number of cores)')
+    return p
+
+
 def main(args=None):
     """
-    Run one TwinNode: ``gear_twin_node [--executor twin|single|events] [--ros-args ...]``.
+    Run TwinNode(s): ``gear_twin_node [--executor ...] [--namespaces ...] [--ros-args ...]``.
 
-    twin (default): :class:`TwinExecutor`, a SingleThreadedExecutor with a fast path for the
-    input subscriptions. single: rclpy's SingleThreadedExecutor with batched input callbacks.
-    events: rclpy.experimental.EventsExecutor, lower overhead per message but, in rclpy 7.1.6,
-    it can stop dispatching a subscription that received messages before it was attached.
+    One twin by default; ``--namespaces /a,/b`` runs one twin per namespace on one executor
+    (``--threads`` for TwinExecutor). Exit status 2 with one line on a startup error.
     """
     argv = sys.argv if args is None else args
     plain = rclpy.utilities.remove_ros_args(argv)[1:]
-    if '-h' in plain or '--help' in plain:
-        print('usage: gear_twin_node [--executor twin|single|events] [--ros-args -p NAME:=VALUE'
-              ' | --params-file FILE | -r __ns:=/NS ...]\n'
-              'Parameters, topics and services: config/twin_node.yaml and the README.')
-        return
-    rclpy.init(args=argv)
-    kind = 'twin'
-    if '--executor' in plain:
-        i = plain.index('--executor')
-        kind = plain[i + 1] if i + 1 < len(plain) else ''
-    if kind not in ('events', 'single', 'twin'):
-        print('gear_twin_node: --executor must be twin, single or events', file=sys.stderr)
-        rclpy.try_shutdown()
+    opts = _main_parser().parse_args(plain)      # --help / bad options exit here
+    kind = opts.executor
+    names = [n.strip() for n in opts.namespaces.split(',') if n.strip()]
+    if not 1 <= opts.threads <= 64:
+        print('gear_twin_node: --threads must be 1 .. 64', file=sys.stderr)
         sys.exit(2)
+    rclpy.init(args=argv)
+    nodes = []
     try:
-        node = TwinNode(drain=kind != 'events')
+        for ns in names or [None]:
+            kw = {} if ns is None else {'namespace': ns}
+            nodes.append(TwinNode(drain=kind != 'events', **kw))
     except StartupError as exc:
         print(f'gear_twin_node: {exc}', file=sys.stderr)
+        for node in nodes:
+            node.destroy_node()
         rclpy.try_shutdown()
         sys.exit(2)
     if kind == 'events':
@@ -1217,8 +1236,9 @@ def main(args=None):
     elif kind == 'single':
         executor = SingleThreadedExecutor()
     else:
-        executor = TwinExecutor()
-    executor.add_node(node)
+        executor = TwinExecutor(threads=opts.threads)
+    for node in nodes:
+        executor.add_node(node)
     try:
         # spin() of the experimental EventsExecutor does not return on SIGTERM (rclpy 7.1.6):
         # spin in slices and stop when the signal handler has shut the context down.
@@ -1232,8 +1252,12 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.drain()     # what DDS still holds: recorded and computed, not dropped
-        node.destroy_node()
+        for node in nodes:
+            node.drain()     # what DDS still holds: recorded and computed, not dropped
+        if isinstance(executor, TwinExecutor):
+            executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
         rclpy.try_shutdown()
 
 

@@ -659,3 +659,52 @@ def test_basis_of_another_gear_set_is_refused_at_startup(ros, tmp_path):
     # The same file is accepted with the gear set it was built for.
     twin = ros.twin('good_basis', basis_file=str(path), gearset_config=str(other_yaml))
     assert twin.status()['basis_file'] == str(path)
+
+
+def test_console_script_runs_several_twins_in_one_process(ros, gearset):
+    import signal
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'gear_twin.node', '--namespaces', '/m_a,/m_b', '--threads', '2',
+         '--ros-args', '-p', 'input_qos:=reliable', '-p', 'max_future:=0.0', '--log-level',
+         'warn'], env=env, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        outs = {ns: Collector(ros, ns) for ns in ('m_a', 'm_b')}
+        n = 41
+        t0 = start_stamp()
+        stamps = t0 + MS * np.arange(n)
+        drivers = []
+        for ns, tq in (('m_a', 60.0), ('m_b', 120.0)):
+            d = Driver(ros, ns, stamps, np.full(n, tq), np.full(n, 70.0))
+            d.timer.cancel()
+            drivers.append(d)
+        # Start driving once both twins subscribed (startup loads the kernels).
+        assert ros.spin_until(lambda: all(d.pt.get_subscription_count() and
+                                          d.ps.get_subscription_count() for d in drivers),
+                              timeout=60.0)
+        for d in drivers:
+            d.timer.reset()
+        assert ros.spin_until(lambda: all(len(o.windows) >= n - 1 for o in outs.values()),
+                              timeout=30.0)
+        for ns, tq in (('m_a', 60.0), ('m_b', 120.0)):
+            _, _, v = outs[ns].matrix()
+            np.testing.assert_allclose(v[:, Q['torque'], 0], tq, rtol=1e-12)
+            np.testing.assert_allclose(v[:, Q['force_static'], 0], tq / rb1(gearset),
+                                       rtol=1e-12)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_console_script_help_and_bad_options():
+    run = [sys.executable, '-m', 'gear_twin.node']
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
+    h = subprocess.run(run + ['--help'], capture_output=True, text=True, timeout=60, env=env,
+                       cwd=ROOT)
+    assert h.returncode == 0 and '--namespaces' in h.stdout and '--ros-args' in h.stdout
+    bad = subprocess.run(run + ['--executor', 'fast'], capture_output=True, text=True,
+                         timeout=60, env=env, cwd=ROOT)
+    assert bad.returncode == 2 and 'executor' in bad.stderr
