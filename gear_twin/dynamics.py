@@ -369,6 +369,24 @@ def static_deflection(model, torque, phase=None):
 # ---------------------------------------------------------------------------------------------
 # State and block API
 
+def _state_slot(index, doc, kind=float):
+    """Return a property stored in DynamicsState._st[index] (kind int, float or optional)."""
+    if kind is int:
+        def get(self):
+            return int(self._st[index])
+    elif kind is None:
+        def get(self):
+            v = float(self._st[index])
+            return None if math.isnan(v) else v
+    else:
+        def get(self):
+            return float(self._st[index])
+
+    def put(self, value):
+        self._st[index] = math.nan if value is None else value
+    return property(get, put, doc=doc)
+
+
 class DynamicsState:
     """
     Mutable state of the mesh model between blocks.
@@ -376,12 +394,43 @@ class DynamicsState:
     time (s), mesh_phase in [0, 1), deflection x (m) and rate (m/s), contact regime (1 drive,
     0 separated, -1 back flank), the modal oscillators in complex first-order form
     eta = q' - conj(lambda) q (q, q' available as modal_q, modal_qd), and the last input samples
-    (first-order hold).
+    (first-order hold; None before the first block).
+
+    Storage: the scalars live in one float array in the kernel's layout and eta in two real
+    arrays, updated in place by the compiled kernel (no packing per block); the attributes
+    are properties over them. modal_eta returns a new complex array on every read: assign it
+    to change the state.
     """
+
+    time = _state_slot(0, 'Time of the last sample (s).')
+    mesh_phase = _state_slot(1, 'Mesh phase in [0, 1) at time.')
+    deflection = _state_slot(2, 'Mesh deflection x (m).')
+    deflection_rate = _state_slot(3, 'Mesh deflection rate (m/s).')
+    last_torque = _state_slot(4, 'Last torque sample (N m), None before the first.', None)
+    last_speed = _state_slot(5, 'Last speed sample (rad/s), None before the first.', None)
+    contact = _state_slot(6, 'Contact regime: 1 drive flank, 0 separated, -1 back flank.', int)
 
     def __init__(self, model):
         self._model = model
+        # time, phase, x, x', last torque (NaN: none), last speed (NaN: none), contact.
+        self._st = np.zeros(7)
+        self._er = np.zeros(model.n_modes)       # eta.real
+        self._ei = np.zeros(model.n_modes)       # eta.imag
         self.reset()
+
+    @property
+    def modal_eta(self):
+        """Return the modal state eta (N,) complex (a new array)."""
+        return self._er + 1j * self._ei
+
+    @modal_eta.setter
+    def modal_eta(self, eta):
+        eta = np.asarray(eta, dtype=complex).reshape(-1)
+        if eta.shape != self._er.shape:
+            raise ValueError(f'DynamicsState.modal_eta: shape {eta.shape}, expected'
+                             f' {self._er.shape}')
+        self._er[:] = eta.real
+        self._ei[:] = eta.imag
 
     def reset(self, torque=None, phase=0.0, speed=None, time=0.0):
         """
@@ -397,7 +446,8 @@ class DynamicsState:
         self.deflection = 0.0
         self.deflection_rate = 0.0
         self.contact = 1
-        self.modal_eta = np.zeros(m.n_modes, dtype=complex)
+        self._er[:] = 0.0
+        self._ei[:] = 0.0
         self.last_torque = None
         self.last_speed = None if speed is None else float(speed)
         if torque is not None:
@@ -417,8 +467,7 @@ class DynamicsState:
     def modal_q(self):
         """Modal coordinates q (N,)."""
         t = self._model._tables
-        return self.modal_eta.imag / t['omega_d'] if self._model.modal is not None \
-            else np.zeros(0)
+        return self._ei / t['omega_d'] if self._model.modal is not None else np.zeros(0)
 
     @property
     def modal_qd(self):
@@ -426,7 +475,7 @@ class DynamicsState:
         if self._model.modal is None:
             return np.zeros(0)
         t = self._model._tables
-        return self.modal_eta.real + t['lam'].real * self.modal_q
+        return self._er + t['lam'].real * self.modal_q
 
 
 @dataclass(frozen=True, eq=False)
@@ -477,10 +526,9 @@ def advance(model, state, torque, speed):
         state.last_torque = float(torque[0])
     if state.last_speed is None:
         state.last_speed = float(speed[0])
-    st = np.array([state.time, state.mesh_phase, state.deflection, state.deflection_rate,
-                   state.last_torque, state.last_speed, float(state.contact)])
-    eta = np.asarray(state.modal_eta, dtype=complex)
-    er, ei = np.ascontiguousarray(eta.real), np.ascontiguousarray(eta.imag)
+    # The kernel updates the state's own arrays in place (time, phase, x, x', last samples,
+    # contact; eta real and imaginary parts).
+    st, er, ei = state._st, state._er, state._ei
     nn, nh = t['nodes'].size, t['ste_a'].size
     _kernel(model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
             t['bp'], t['levels'], t['E'], t['ste_a'], t['ste_psi'],
@@ -494,12 +542,6 @@ def advance(model, state, torque, speed):
             np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nh),
             np.empty(nh), np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)),
             np.empty((nn + 1, nm)), np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm))
-    eta = er + 1j * ei
-    state.time, state.mesh_phase = float(st[0]), float(st[1])
-    state.deflection, state.deflection_rate = float(st[2]), float(st[3])
-    state.last_torque, state.last_speed = float(st[4]), float(st[5])
-    state.contact = int(st[6])
-    state.modal_eta = eta
     return _block(model, out, contact, modal_q, torque)
 
 

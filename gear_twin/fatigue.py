@@ -179,14 +179,21 @@ def _inverse_life(s, s_knee, n_knee, k1, k2, s_static):
 
 @numba.njit(cache=True)
 def _damage_update(teeth, stress, stack, depth, cand, direction, started, touched, closed,
-                   cycles, residue, sn):
+                   cycles, residue, sn, prefix, valid, out_channel, out_range, out_max):
     """
     Count stress (K, 2) of teeth (K, 2) (pair 0 then pair 1 per sample) and update the damage.
 
     closed/cycles accumulate the closed cycles per tooth; residue holds the half-cycle damage
     of each tooth's open residue, recomputed only for the teeth fed here. Non-finite stress
     samples are skipped. Returns the damage (closed + residue) of the worst tooth, or -1 (and
-    changes nothing) when a tooth id is outside [0, n_teeth).
+    changes nothing) when a tooth id is outside [0, n_teeth), -2 when the cycle buffers
+    out_channel (int64), out_range, out_max are shorter than 2 K + n_teeth + 2.
+
+    prefix (n_teeth, capacity), valid (n_teeth,): running sums of each residue's half cycles
+    between stacked reversals, prefix[c, j] after j of them, of which the first valid[c] are
+    still those of the current stack. The residue sum continues from there in the same order,
+    so it is bit-identical to summing from the start and costs only the reversals that
+    changed (a tooth keeps ~20 reversals open over its passage).
     """
     s_knee, n_knee, k1, k2, s_static = sn[0], sn[1], sn[2], sn[3], sn[4]
     n_teeth = closed.shape[0]
@@ -197,9 +204,8 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
     # The samples go straight into the four-point states (the body of _feed, pair 0 then
     # pair 1 of each sample), without staging (channel, value) copies.
     cap = 2 * teeth.shape[0] + n_teeth + 2
-    out_channel = np.empty(cap, dtype=np.int64)
-    out_range = np.empty(cap)
-    out_max = np.empty(cap)
+    if out_range.shape[0] < cap or out_max.shape[0] < cap or out_channel.shape[0] < cap:
+        return -2.0
     n = 0
     depth_cap = stack.shape[1]
     for k in range(teeth.shape[0]):
@@ -221,6 +227,7 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
                     depth[c] = 1
                     direction[c] = 1 if x > cand[c] else -1
                     cand[c] = x
+                    valid[c] = 0
                 continue
             dx = x - cand[c]
             if dx * dr > 0.0:
@@ -238,7 +245,11 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
                 for i in range(depth_cap - 1):
                     stack[c, i] = stack[c, i + 1]
                 depth[c] -= 1
+                valid[c] = 0
             stack[c, depth[c]] = cand[c]
+            # The half cycles up to reversal depth - 1 still stand (they end at or before it).
+            if valid[c] > depth[c] - 1:
+                valid[c] = depth[c] - 1
             depth[c] += 1
             direction[c] = -dr
             cand[c] = x
@@ -256,6 +267,8 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
                     n += 1
                     stack[c, kd - 3] = dd
                     depth[c] = kd - 2
+                    if valid[c] > kd - 4:
+                        valid[c] = kd - 4
                 else:
                     break
     for i in range(n):
@@ -274,14 +287,23 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
             r = 0.0
             kd = depth[c]
             if kd > 0:
-                prev = stack[c, 0]
-                for j in range(1, kd + 1):
+                # Half cycles 1 .. kd - 1 between stacked reversals (prefix sums kept), then
+                # the last one to the candidate point: the order of summing the original way.
+                j0 = min(valid[c], kd - 1)
+                if j0 < 0:
+                    j0 = 0
+                r = prefix[c, j0]
+                prev = stack[c, j0]
+                for j in range(j0 + 1, kd + 1):
                     if j == kd and direction[c] == 0:
                         break
                     x = stack[c, j] if j < kd else cand[c]
                     s_eq = math.sqrt(max(max(x, prev), 0.0) * abs(x - prev))
                     r += 0.5 * _inverse_life(s_eq, s_knee, n_knee, k1, k2, s_static)
+                    if j < kd:
+                        prefix[c, j] = r
                     prev = x
+                valid[c] = kd - 1
             residue[c] = r
         d = closed[c] + residue[c]
         if d > worst:
@@ -388,6 +410,12 @@ def rainflow_cycles(series):
 # ---------------------------------------------------------------------------------------------
 # Damage of the teeth
 
+def cycle_buffers(samples, teeth):
+    """Return the scratch (channel, range, max) arrays _damage_update needs for a block."""
+    cap = 2 * int(samples) + int(teeth) + 2
+    return np.empty(cap, dtype=np.int64), np.empty(cap), np.empty(cap)
+
+
 class ToothDamage:
     """
     Miner damage of every tooth of one gear from its tooth-root stress history.
@@ -410,6 +438,11 @@ class ToothDamage:
         self._residue = np.zeros(self.teeth)  # half-cycle damage of each open residue
         self._touched = np.zeros(self.teeth, dtype=np.bool_)
         self._sn = np.zeros(5)
+        self._scal = np.zeros(2)              # smoothed damage rate, last damage
+        # Running residue sums per tooth (see _damage_update): prefix[c, 0] stays 0.
+        self._prefix = np.zeros(self._counter._stack.shape)
+        self._valid = np.zeros(self.teeth, dtype=np.int64)
+        self._cycle_buffers = cycle_buffers(0, self.teeth)
         self.reset()
 
     def reset(self):
@@ -424,12 +457,29 @@ class ToothDamage:
         self._counter.feed(np.arange(self.teeth), np.zeros(self.teeth))
         self.closed[:] = 0.0
         self.cycles[:] = 0.0
+        self._valid[:] = 0
         self._residue[:] = 0.0
         self._touched[:] = False
         c = self.curve
         self._sn[:] = (c.s_knee, c.n_knee, c.k1, c.k2, c.s_static)
         self._rate = 0.0
         self._last_damage = 0.0
+
+    @property
+    def _rate(self):
+        return float(self._scal[0])
+
+    @_rate.setter
+    def _rate(self, value):
+        self._scal[0] = value
+
+    @property
+    def _last_damage(self):
+        return float(self._scal[1])
+
+    @_last_damage.setter
+    def _last_damage(self, value):
+        self._scal[1] = value
 
     def update(self, tooth, stress, duration):
         """
@@ -444,8 +494,12 @@ class ToothDamage:
             raise ValueError(f'ToothDamage.update: tooth {tooth.shape} and stress'
                              f' {stress.shape} differ')
         rc = self._counter
+        cap = 2 * tooth.shape[0] + self.teeth + 2
+        if self._cycle_buffers[1].shape[0] < cap:
+            self._cycle_buffers = cycle_buffers(tooth.shape[0], self.teeth)
         d = _damage_update(tooth, stress, rc._stack, rc._depth, rc._cand, rc._dir, rc._started,
-                           self._touched, self.closed, self.cycles, self._residue, self._sn)
+                           self._touched, self.closed, self.cycles, self._residue, self._sn,
+                           self._prefix, self._valid, *self._cycle_buffers)
         if d < 0.0:
             raise ValueError('ToothDamage.update: tooth id outside [0, teeth)')
         if duration > 0.0:

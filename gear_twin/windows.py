@@ -82,3 +82,25 @@ def _stats_row(out, q, m, a):
         out[w, q, 1] = hi
         out[w, q, 2] = mn
         out[w, q, 3] = total / m
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_table(out, m, series, torque, speed, scalars, life_clamp):
+    """
+    Fill out (W, len(QUANTITIES), len(STATS)) as window_values does, from raw rows.
+
+    series (8, >= W m): the first eight QUANTITIES rows, NaN-guarded; torque, speed (>= W m);
+    scalars (4,): damage and remaining life of pinion and wheel, clamped here to life_clamp
+    (values > 0 only, like window_values). The compiled fast path of Twin.advance_windows.
+    """
+    for q in range(8):
+        _stats_row(out, q, m, series[q])
+    _stats_row(out, 8, m, torque)
+    _stats_row(out, 9, m, speed)
+    for i in range(4):
+        v = scalars[i]
+        if v > 0 and life_clamp < v:
+            v = life_clamp
+        for w in range(out.shape[0]):
+            for s in range(out.shape[2]):
+                out[w, _SERIES + i, s] = v
