@@ -250,6 +250,8 @@ class TwinNode(Node):
         self._last_warnings = ()
         self._last_keys = ()
         self._last_resonance_ns = 0
+        self._last_active_keys = ()
+        self._last_text_check_ns = 0
         self._skipped_pending = False
         self._publish_errors = 0
 
@@ -589,7 +591,7 @@ class TwinNode(Node):
                 low = np.asarray(low_load).reshape(n_windows, m).any(axis=1)
                 loss = (np.asarray(block.contact).reshape(n_windows, m) != 1).any(axis=1)
                 new_warnings = getattr(block, 'warnings', ())
-            ok = bool(np.isfinite(vals).all())
+            ok = math.isfinite(vals.sum()) or bool(np.isfinite(vals).all())
             problem = 'non-finite values'
         except Exception as exc:   # noqa: B902 -- a core failure must not stop the node
             ok, problem = False, f'{type(exc).__name__}: {exc}'
@@ -646,6 +648,12 @@ class TwinNode(Node):
             except Exception as exc:   # noqa: B902 -- the viewer must never stop the twin
                 self._viewer_error = f'rerun logging failed: {exc}'
                 self._viewer = None
+        keys = getattr(self._core, 'active_keys', None)
+        if keys is not None and keys == self._last_active_keys and not new_warnings and (
+                not keys or res.stamp_end - self._last_text_check_ns < 1e9):
+            return      # same conditions, texts looked at less than 1 s ago: nothing to do
+        self._last_active_keys = keys
+        self._last_text_check_ns = res.stamp_end
         warnings = tuple(getattr(self._core, 'active_warnings', None) or new_warnings or ())
         if warnings != self._last_warnings:
             # The texts carry live numbers (rpm, %): republish a changed text at most once a
@@ -837,6 +845,7 @@ class TwinNode(Node):
         self._sync.reset(time.monotonic())
         self._last_warnings = ()
         self._last_keys = ()
+        self._last_active_keys = ()
         response.success = True
         response.message = 'twin state, fatigue damage and input time base reset'
         self.get_logger().info(response.message)
@@ -1014,7 +1023,7 @@ class TwinExecutor(SingleThreadedExecutor):
     the compiled kernels (resampling, dynamics) run side by side.
     """
 
-    def __init__(self, *, context=None, general_period=0.02, tick=0.0005, idle_after=0.05,
+    def __init__(self, *, context=None, general_period=0.05, tick=0.0005, idle_after=0.05,
                  threads=1):
         """Create the executor (periods in s, threads polling the twins; see the class doc)."""
         super().__init__(context=context)

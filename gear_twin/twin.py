@@ -197,6 +197,16 @@ class Twin:
             self._refresh_resonance_texts()
         return tuple(self._active.values())
 
+    @property
+    def active_keys(self):
+        """
+        Return the keys of the active conditions (cheap: no texts are built).
+
+        ('resonance', mode, harmonic), ('contact',), ('damage', gear): equal keys mean the same
+        conditions hold (only the numbers in their texts may have moved with the speed).
+        """
+        return tuple(self._active)
+
     def _refresh_resonance_texts(self):
         """Make the resonance texts advance_windows left for later (same keys, new speed)."""
         speed, self._stale_speed = self._stale_speed, None
