@@ -371,9 +371,16 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
     for t in twins:
         ex.add_node(t)
     halt = spin_thread(ex)
+    import psutil
     proc = subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
                              '--duration', str(duration)], env=env, cwd=ROOT)
+    me = psutil.Process()
     try:
+        # CPU of this process (the twins) and of the feeder over the middle of the trial.
+        time.sleep(min(3.0, duration / 2.0))
+        c0, f0, w0 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
+        time.sleep(1.0)
+        c1, f1, w1 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
         proc.wait(timeout=duration + 60)
         time.sleep(0.3)
         stats = [t.status() for t in twins]
@@ -386,10 +393,23 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
           and s['windows_published'] >= 0.95 * expected for s in stats]
     worst = max(s['lag_s'] for s in stats)
     least = min(s['windows_published'] for s in stats)
+    twins_cpu = (c1.user + c1.system - c0.user - c0.system) / (w1 - w0)
+    feed_cpu = (f1 - f0) / (w1 - w0)
     print(f'  {n:3d} twins: {"real time" if all(ok) else "NOT real time"}'
           f' (worst lag {worst * 1e3:.1f} ms, fewest windows {least}/{expected:.0f},'
-          f' skipped {sum(s["skipped_s"] for s in stats):.2f} s)', flush=True)
+          f' skipped {sum(s["skipped_s"] for s in stats):.2f} s; CPU: twins process'
+          f' {twins_cpu * 100:.0f} %, feeder {feed_cpu * 100:.0f} % of one core)', flush=True)
     return all(ok)
+
+
+def _cpu(pid):
+    """Return user + system CPU seconds of process pid (0 once it has exited)."""
+    import psutil
+    try:
+        t = psutil.Process(pid).cpu_times()
+    except psutil.NoSuchProcess:
+        return 0.0
+    return t.user + t.system
 
 
 def search(ctx, basis_file, opts, env, block, label):
@@ -427,8 +447,9 @@ def main():
                     ' (rclpy SingleThreadedExecutor)')
     ap.add_argument('--async-publish', action='store_true',
                     help="Fast DDS's asynchronous publication mode (measured: higher latency)")
-    ap.add_argument('--threads', type=int, default=2,
-                    help='TwinExecutor threads in the many-twins trial (default 2: both cores)')
+    ap.add_argument('--threads', type=int, default=1,
+                    help='TwinExecutor threads in the many-twins trial (measured: 2 is no faster,'
+                    ' the Python parts take turns on the GIL)')
     opts = ap.parse_args()
     EXECUTOR[0] = opts.executor
     THREADS[0] = opts.threads
