@@ -71,3 +71,48 @@ class ArrayEncoder:
     def encode(self, values):
         """Return the CDR bytes for one message; values: float64 array of self.length."""
         return self._prefix + values.tobytes()
+
+
+_U32 = struct.Struct('<I')
+_F64 = struct.Struct('<d')
+
+
+def decode_joint_state(data, joint):
+    """
+    Return (stamp_ns, frame_id bytes, effort, velocity) of joint in a sensor_msgs/JointState.
+
+    joint: the joint name as bytes. effort / velocity are None when the joint is not named or
+    its array is shorter than the name list position. Returns None for a payload this decoder
+    does not read (big endian, XCDR2): let rclpy decode it. Raises struct.error or ValueError
+    on truncated or inconsistent bytes.
+    """
+    if data[1] != 1:
+        return None
+    sec, nsec, n = _HDR.unpack_from(data, 4)
+    pos = 16 + n
+    frame = data[16:pos - 1]
+    pos += -(pos - 4) % 4
+    count = _U32.unpack_from(data, pos)[0]
+    pos += 4
+    index = None
+    for i in range(count):
+        pos += -(pos - 4) % 4
+        n = _U32.unpack_from(data, pos)[0]
+        if index is None and data[pos + 4:pos + 3 + n] == joint and n == len(joint) + 1:
+            index = i
+        pos += 4 + n
+        if pos > len(data):
+            raise ValueError('JointState: name past the end of the message')
+    values = []
+    for _ in range(3):                       # position, velocity, effort
+        pos += -(pos - 4) % 4
+        k = _U32.unpack_from(data, pos)[0]
+        pos += 4
+        if k:
+            pos += -(pos - 4) % 8
+        if pos + 8 * k > len(data):
+            raise ValueError('JointState: array past the end of the message')
+        values.append(_F64.unpack_from(data, pos + 8 * index)[0]
+                      if index is not None and index < k else None)
+        pos += 8 * k
+    return sec * 1000000000 + nsec, frame, values[2], values[1]

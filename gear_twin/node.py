@@ -35,7 +35,8 @@ from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from gear_twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJECT_REASONS,
                               warm_up as warm_up_inputs)
-from gear_twin.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
+from gear_twin.messages import (ArrayEncoder, decode_joint_state, decode_stamped_z,
+                                WrenchEncoder)
 from gear_twin.params import config_hash, ConfigError, load_gearset
 from gear_twin.resources import default_gearset_path
 from gear_twin.windows import (FLAGS, HEADER, LIFE_CLAMP, QUANTITIES,  # noqa: F401 (API)
@@ -244,6 +245,7 @@ class TwinNode(Node):
         self._wrench = WrenchEncoder(p['output_frame_id'])
         self._out_buf = np.zeros(self._array.length)
         self._frame_bytes = p['input_frame_id'].encode()
+        self._joint_bytes = p['joint_name'].encode()
         self._use_sim_time = bool(self.get_parameter('use_sim_time').value)
         self._min_block = self._block_steps(p['compute_block'])
         self._max_steps = max(self._window, self._min_block, int(0.05 * self._rate))
@@ -520,25 +522,39 @@ class TwinNode(Node):
     def _ingest_joint_state(self, data, stream, msg_type, now, clock):
         sync = self._sync
         try:
-            m = deserialize_message(data, JointState)
+            d = decode_joint_state(data, self._joint_bytes)    # direct CDR: 2.7 us vs 15 us
+            if d is None:
+                d = self._joint_state_slow(data)
         except Exception:   # noqa: B902 -- undecodable bytes from the wire
             sync.torque.reject('malformed')
             sync.speed.reject('malformed')
             return
+        stamp, frame, effort, velocity = d
+        if self._frame_bytes:
+            frame = self._p['input_frame_id'] if frame == self._frame_bytes else \
+                frame.decode(errors='replace')
+        else:
+            frame = None
+        if effort is not None:
+            sync.torque.push(stamp, effort, now, frame, clock)
+        else:
+            sync.torque.reject('missing_field')
+        if velocity is not None:
+            sync.speed.push(stamp, velocity, now, frame, clock)
+        else:
+            sync.speed.reject('missing_field')
+
+    def _joint_state_slow(self, data):
+        """Decode a JointState rclpy's way (payloads decode_joint_state does not read)."""
+        m = deserialize_message(data, JointState)
         stamp = m.header.stamp.sec * 1000000000 + m.header.stamp.nanosec
-        frame = m.header.frame_id if self._frame_bytes else None
         try:
             i = list(m.name).index(self._p['joint_name'])
         except ValueError:
             i = None
-        if i is not None and i < len(m.effort):
-            sync.torque.push(stamp, float(m.effort[i]), now, frame, clock)
-        else:
-            sync.torque.reject('missing_field')
-        if i is not None and i < len(m.velocity):
-            sync.speed.push(stamp, float(m.velocity[i]), now, frame, clock)
-        else:
-            sync.speed.reject('missing_field')
+        effort = float(m.effort[i]) if i is not None and i < len(m.effort) else None
+        velocity = float(m.velocity[i]) if i is not None and i < len(m.velocity) else None
+        return stamp, m.header.frame_id.encode(), effort, velocity
 
     # --- the twin -----------------------------------------------------------------------
     def _process(self, now, flush=False):
