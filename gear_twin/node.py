@@ -436,19 +436,10 @@ class TwinNode(Node):
         t0 = time.perf_counter()
         now = time.monotonic()
         clock = self._clock_ns()
-        handle = sub.handle
         ingest = self._ingest_joint_state if stream is None else self._ingest_stamped
-        for _ in range(_MAX_BATCH if self._drain_queue else 1):
-            if self._recorder is not None:
-                self._record(topic, data)
-            ingest(data, stream, msg_type, now, clock)
-            if not self._drain_queue:
-                break
-            with handle:
-                taken = handle.take_message(msg_type, True)
-            if taken is None:
-                break
-            data = taken[0]
+        self._ingest_one(data, stream, topic, msg_type, ingest, now, clock)
+        if self._drain_queue:
+            self._ingest_queued(sub, stream, topic, msg_type, ingest, now, clock)
         self._process(now)
         self._stat_compute += time.perf_counter() - t0
 
@@ -465,21 +456,29 @@ class TwinNode(Node):
         clock = self._clock_ns()
         got = 0
         for sub, stream, topic, msg_type, ingest in self._poll_plan:
-            handle = sub.handle
-            with handle:
-                for _ in range(_MAX_BATCH):
-                    taken = handle.take_message(msg_type, True)
-                    if taken is None:
-                        break
-                    data = taken[0]
-                    if self._recorder is not None:
-                        self._record(topic, data)
-                    ingest(data, stream, msg_type, now, clock)
-                    got += 1
+            got += self._ingest_queued(sub, stream, topic, msg_type, ingest, now, clock)
         if got:
             self._process(now)
             self._stat_compute += time.perf_counter() - t0
         return got
+
+    def _ingest_queued(self, sub, stream, topic, msg_type, ingest, now, clock):
+        """Take and ingest up to _MAX_BATCH queued messages of sub; return how many."""
+        handle = sub.handle
+        got = 0
+        with handle:
+            for _ in range(_MAX_BATCH):
+                taken = handle.take_message(msg_type, True)
+                if taken is None:
+                    break
+                self._ingest_one(taken[0], stream, topic, msg_type, ingest, now, clock)
+                got += 1
+        return got
+
+    def _ingest_one(self, data, stream, topic, msg_type, ingest, now, clock):
+        if self._recorder is not None:
+            self._record(topic, data)
+        ingest(data, stream, msg_type, now, clock)
 
     def drain(self):
         """
