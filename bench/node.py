@@ -376,8 +376,13 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
                              '--duration', str(duration)], env=env, cwd=ROOT)
     me = psutil.Process()
     try:
-        # CPU of this process (the twins) and of the feeder over the middle of the trial.
-        time.sleep(min(3.0, duration / 2.0))
+        # CPU of this process (the twins) and of the feeder over 1 s of steady feeding: from
+        # 0.5 s after every twin published its first window (the feeder waits for discovery).
+        end = time.monotonic() + 30.0
+        while time.monotonic() < end and proc.poll() is None and \
+                min(t._windows_out for t in twins) == 0:
+            time.sleep(0.05)
+        time.sleep(0.5)
         c0, f0, w0 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
         time.sleep(1.0)
         c1, f1, w1 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
