@@ -380,7 +380,7 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
         # 0.5 s after every twin published its first window (the feeder waits for discovery).
         end = time.monotonic() + 30.0
         while time.monotonic() < end and proc.poll() is None and \
-                min(t._windows_out for t in twins) == 0:
+                min(t.status()['windows_published'] for t in twins) == 0:
             time.sleep(0.05)
         time.sleep(0.5)
         c0, f0, w0 = me.cpu_times(), _cpu(proc.pid), time.monotonic()

@@ -416,6 +416,29 @@ def cycle_buffers(samples, teeth):
     return np.empty(cap, dtype=np.int64), np.empty(cap), np.empty(cap)
 
 
+@numba.njit(cache=True, nogil=True)
+def _rate_life(d, last, rate, duration, decay):
+    """
+    Return (smoothed damage rate, remaining life) after damage went from last to d.
+
+    Over duration s (<= 0: rate unchanged) the rate moves by decay = 1 - exp(-duration / tau)
+    towards the block's rate max(d - last, 0) / duration; life = max(1 - d, 0) / rate, inf
+    while the rate is 0. ToothDamage and the twin's compiled pipeline both use it.
+    """
+    if duration > 0.0:
+        inc = d - last
+        if 0.0 > inc:
+            inc = 0.0
+        inc = inc / duration
+        rate += decay * (inc - rate)
+    if rate <= 0.0:
+        return rate, math.inf
+    rest = 1.0 - d
+    if 0.0 > rest:
+        rest = 0.0
+    return rate, rest / rate
+
+
 class ToothDamage:
     """
     Miner damage of every tooth of one gear from its tooth-root stress history.
@@ -503,9 +526,8 @@ class ToothDamage:
         if d < 0.0:
             raise ValueError('ToothDamage.update: tooth id outside [0, teeth)')
         if duration > 0.0:
-            inc = max(d - self._last_damage, 0.0) / duration
-            a = 1.0 - math.exp(-duration / self.time_constant)
-            self._rate += a * (inc - self._rate)
+            decay = 1.0 - math.exp(-duration / self.time_constant)
+            self._rate = _rate_life(d, self._last_damage, self._rate, duration, decay)[0]
         self._last_damage = d
         return d
 
@@ -525,6 +547,4 @@ class ToothDamage:
 
     def life_remaining(self):
         """Return the remaining life (s) at the current damage rate (inf while it is 0)."""
-        if self._rate <= 0.0:
-            return math.inf
-        return max(1.0 - self._last_damage, 0.0) / self._rate
+        return _rate_life(self._last_damage, self._last_damage, self._rate, 0.0, 0.0)[1]

@@ -27,7 +27,8 @@ from gear_twin import stress as stress_module
 from gear_twin import windows as windows_module
 from gear_twin.dynamics import (_kernel, advance, build_model, DynamicsState,
                                 LOW_LOAD_FRACTION, ModalSet)
-from gear_twin.fatigue import _damage_update, cycle_buffers, SNCurve, ToothDamage
+from gear_twin.fatigue import (_damage_update, _rate_life, cycle_buffers, SNCurve,
+                               ToothDamage)
 from gear_twin.geometry import pair_geometry
 from gear_twin.resonance import campbell, modes_of, ResonanceChecker
 from gear_twin.stress import _estimate, estimate, make_tables, von_mises_field
@@ -823,23 +824,6 @@ def _cache_depends_on(dispatcher, *modules):
         with open(mod.__file__, 'rb') as fh:
             digest.update(fh.read())
     cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
-
-
-@numba.njit(cache=True, nogil=True)
-def _rate_life(d, last, rate, duration, decay):
-    """Return ToothDamage.update's new rate and then life_remaining(), same arithmetic."""
-    if duration > 0.0:
-        inc = d - last
-        if 0.0 > inc:
-            inc = 0.0
-        inc = inc / duration
-        rate += decay * (inc - rate)
-    if rate <= 0.0:
-        return rate, math.inf
-    rest = 1.0 - d
-    if 0.0 > rest:
-        rest = 0.0
-    return rate, rest / rate
 
 
 @numba.njit(cache=True, nogil=True)

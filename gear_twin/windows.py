@@ -41,26 +41,10 @@ def window_values(block, n_windows, life_clamp=LIFE_CLAMP):
         raise ValueError(f'window_values: {n} samples per series (all 1-D, equal length) do not'
                          f' split into {n_windows} windows')
     out = np.empty((n_windows, len(QUANTITIES), len(STATS)))
-    _window_stats(out, n // n_windows, *series)
-    scalars = [float(getattr(block, q)) for q, _ in QUANTITIES[_SERIES:]]
-    scalars = [min(v, life_clamp) if v > 0 else v for v in scalars]
-    out[:, _SERIES:, :] = np.asarray(scalars)[None, :, None]
+    scalars = np.array([float(getattr(block, q)) for q, _ in QUANTITIES[_SERIES:]])
+    _window_table(out, n // n_windows, np.stack(series[:8]), series[8], series[9], scalars,
+                  float(life_clamp))
     return out
-
-
-@numba.njit(cache=True)
-def _window_stats(out, m, a0, a1, a2, a3, a4, a5, a6, a7, a8, a9):
-    """Fill out[w, q, :] = (last, max, min, mean) of window w (m samples) of series q."""
-    _stats_row(out, 0, m, a0)
-    _stats_row(out, 1, m, a1)
-    _stats_row(out, 2, m, a2)
-    _stats_row(out, 3, m, a3)
-    _stats_row(out, 4, m, a4)
-    _stats_row(out, 5, m, a5)
-    _stats_row(out, 6, m, a6)
-    _stats_row(out, 7, m, a7)
-    _stats_row(out, 8, m, a8)
-    _stats_row(out, 9, m, a9)
 
 
 @numba.njit(cache=True)
