@@ -1301,7 +1301,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             jn = jj + 1
                             if jn == n_p - 1:
                                 jn = 0
-                            yy = 1.0 - nu / span
+                            yy = (span - nu) / span     # > 0 (1 - nu / span may round to 0)
                             # ypw[n] = Y^(n+2) / ((n+1) (n+2)), n = 0 .. nd + nn - 2.
                             yp = yy * yy
                             for r in range(nd + nn - 1):

@@ -498,3 +498,54 @@ def test_simplified_linear_participation_within_tolerance():
     # The kept nodes are samples; the corners of the piecewise-linear first mode survive.
     assert np.all(np.isin(slim.phase, ph))
     assert 0.3 in slim.phase and 0.7 in slim.phase
+
+
+_BASELINE_SCRIPT = """
+import importlib.util, sys
+import numpy as np
+from gear_twin import dynamics
+from gear_twin.params import load_gearset
+from gear_twin.resources import default_gearset_path
+from gear_twin.twin import Twin
+spec = importlib.util.spec_from_file_location('bench_node', sys.argv[1])
+mod = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mod)
+gs = load_gearset(default_gearset_path())
+twin = Twin(gs, mod.synthetic_basis(gs, 20))
+twin.state.reset(torque=gs.rating.torque)
+n = 2500
+out = dynamics.advance(twin.model, twin.state, np.full(n, gs.rating.torque),
+                       np.full(n, gs.rating.speed))
+np.save(sys.argv[2], np.vstack([out.force_dynamic, out.modal_q.T]))
+"""
+
+
+def test_kernel_on_a_baseline_x86_64_build_equals_the_host_build(tmp_path):
+    """
+    The kernel compiled for plain x86-64 (SSE2, no FMA) gives the host build's result.
+
+    Its floating-point contraction differs: 1 - nu / span of a participation node just before
+    the piece end rounded to exactly 0 there and the kink term divided by it (ZeroDivisionError
+    after 45 blocks of the 20-mode basis); fixed by computing (span - nu) / span. Runs in a
+    subprocess with its own numba cache (~13 s to compile).
+    """
+    import os
+    from pathlib import Path
+    import subprocess
+    import sys
+    bench = Path(__file__).resolve().parents[1] / 'bench' / 'node.py'
+    results = {}
+    for name, extra in (('baseline', {'NUMBA_CPU_NAME': 'x86-64', 'NUMBA_CPU_FEATURES': '',
+                                      'NUMBA_CACHE_DIR': str(tmp_path / 'cache')}),
+                        ('host', {})):
+        env = dict(os.environ, **extra)
+        target = tmp_path / f'{name}.npy'
+        proc = subprocess.run([sys.executable, '-c', _BASELINE_SCRIPT, str(bench), str(target)],
+                              env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        results[name] = np.load(target, allow_pickle=False)
+    base, host = results['baseline'], results['host']
+    assert base.shape == host.shape == (21, 2500)
+    assert np.all(np.isfinite(base))
+    scale = np.max(np.abs(host), axis=1, keepdims=True)
+    assert np.max(np.abs(base - host) / scale) < 1e-9
