@@ -8,10 +8,17 @@ Benchmark of TwinNode: latency, CPU share and how many twins one process keeps r
    time of the speed message stamped s (the input that makes the window computable).
 2. Cross-process latency and CPU: the twin runs as ``python -m gear_twin.node`` in a second
    process; the CPU share of one core is that process's user + system time over wall time
-   (psutil) during steady 1 kHz input, 50 kHz internal rate, 20 body modes.
-3. Twins in real time: N twins in one process (this one), fed at 1 kHz each by a feeder process;
-   N passes when every twin skipped nothing, lags by < 50 ms at the end and published >= 95 %
-   of the expected windows. N doubles until it fails, then bisects.
+   (psutil) during steady 1 kHz input, 50 kHz internal rate, 20 body modes, with this process
+   subscribed to its ``mesh_force`` (reliable); the median of --cpu-trials such processes.
+3. Twins in real time: N twins in one process (this one), fed at 1 kHz each by a feeder process
+   (the rig's sensor drivers: it publishes and subscribes to nothing of the twins; with
+   --feeder-subscribes it also takes every twin's mesh_force, reliable); N passes when every
+   twin skipped nothing, lags by < 50 ms at the end and published >= 95 % of the expected
+   windows. N doubles until it fails, then bisects.
+4. Transport floor (--floor-twins, default 32, the target): the same feeder and that many nodes
+   with the twins' subscriptions and output publishers but no twin (each speed message
+   publishes the two pre-encoded outputs of a window). What the two cores leave over, per twin
+   and millisecond, is the budget the twins themselves would have to fit.
 
 Without ``--basis`` a synthetic 20-mode basis (correct shapes, plausible magnitudes, timing
 only) is written to a temporary file. Last line:
@@ -36,6 +43,7 @@ sys.path.insert(0, str(ROOT))
 MS = 1_000_000
 EXECUTOR = ['twin']    # executor of the twins: 'twin' (gear_twin.node.TwinExecutor) or 'single'
 THREADS = [1]          # TwinExecutor threads for the many-twins trial (--threads)
+SUBSCRIBE = [False]    # the feeder also takes every twin's mesh_force (--feeder-subscribes)
 
 
 def twin_executor(ctx, threads=1):
@@ -106,7 +114,7 @@ def _stamp_of(data):
 class Probe:
     """Publisher of torque/speed for one namespace and a raw mesh_force subscriber."""
 
-    def __init__(self, node, ns, record=True):
+    def __init__(self, node, ns, record=True, subscribe=True):
         from geometry_msgs.msg import TwistStamped, WrenchStamped
         from gear_twin.node import _qos
         qos = _qos('sensor_data', 100)
@@ -116,8 +124,8 @@ class Probe:
         self.latency = []
         self.count = 0
         self.record = record
-        self.sub = node.create_subscription(WrenchStamped, f'{ns}/mesh_force', self._on_out,
-                                            _qos('reliable', 1000), raw=True)
+        self.sub = None if not subscribe else node.create_subscription(
+            WrenchStamped, f'{ns}/mesh_force', self._on_out, _qos('reliable', 1000), raw=True)
 
     def _on_out(self, data):
         # Take everything queued in one callback (as the twin does), each at its own time.
@@ -210,8 +218,12 @@ def in_process(ctx, basis_file, duration, block=()):
     return lat, st
 
 
-def cross_process(ctx, basis_file, duration, env, block=0.0):
-    """Return (latencies (s), cpu fraction of one core) with the twin in a second process."""
+def cross_process(ctx, basis_file, duration, env, block=0.0, subscribe=True):
+    """
+    Return (latencies (s), cpu fraction of one core) with the twin in a second process.
+
+    subscribe False: nothing subscribes to the twin's outputs (no latencies then).
+    """
     import psutil
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -223,7 +235,7 @@ def cross_process(ctx, basis_file, duration, env, block=0.0):
          f'basis_file:={basis_file}', '-p', f'compute_block:={float(block)!r}',
          '--log-level', 'warn', '--', '--executor', EXECUTOR[0]], env=env, cwd=ROOT)
     node = rclpy.create_node('bench_xp', context=ctx)
-    probe = Probe(node, '/xp')
+    probe = Probe(node, '/xp', subscribe=subscribe)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     halt = spin_thread(ex)
@@ -307,7 +319,7 @@ def rclpy_floor(ctx, duration, env, kind):
 
 
 def twin_block_us(gs, basis_file, n_blocks=2000):
-    """Return (Twin.advance, dynamics.advance alone) microseconds per 50-sample block."""
+    """Return (Twin.advance, dynamics.advance, Twin.advance_windows) us per 50-sample block."""
     from gear_twin.basis import load_basis
     from gear_twin.dynamics import advance
     from gear_twin.twin import Twin
@@ -318,6 +330,7 @@ def twin_block_us(gs, basis_file, n_blocks=2000):
     sp = np.full(steps, gs.rating.speed)
     for _ in range(200):
         twin.advance(tq, sp)
+        twin.advance_windows(tq, sp, steps)    # loads its compiled code before the timing
     t0 = time.perf_counter()
     for _ in range(n_blocks):
         twin.advance(tq, sp)
@@ -325,7 +338,10 @@ def twin_block_us(gs, basis_file, n_blocks=2000):
     for _ in range(n_blocks):
         advance(twin.model, twin.state, tq, sp)
     t2 = time.perf_counter()
-    return (t1 - t0) / n_blocks * 1e6, (t2 - t1) / n_blocks * 1e6
+    for _ in range(n_blocks):
+        twin.advance_windows(tq, sp, steps)
+    t3 = time.perf_counter()
+    return tuple((b - a) / n_blocks * 1e6 for a, b in ((t0, t1), (t1, t2), (t2, t3)))
 
 
 def feeder(n, prefix, duration, start_ns):
@@ -336,7 +352,9 @@ def feeder(n, prefix, duration, start_ns):
     rated = load_gearset(default_gearset_path()).rating
     rclpy.init()
     node = rclpy.create_node('bench_feeder')
-    probes = [Probe(node, f'/{prefix}{i}', record=False) for i in range(n)]
+    # The feeder is the rig's sensor drivers: it does not subscribe to the twins' outputs.
+    probes = [Probe(node, f'/{prefix}{i}', record=False, subscribe=SUBSCRIBE[0])
+              for i in range(n)]
     enc = Encoder()
     end = time.monotonic() + 20.0
     while time.monotonic() < end and not all(
@@ -373,7 +391,8 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
     halt = spin_thread(ex)
     import psutil
     proc = subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
-                             '--duration', str(duration)], env=env, cwd=ROOT)
+                             '--duration', str(duration)]
+                            + (['--feeder-subscribes'] if SUBSCRIBE[0] else []), env=env, cwd=ROOT)
     me = psutil.Process()
     try:
         # CPU of this process (the twins) and of the feeder over 1 s of steady feeding: from
@@ -405,6 +424,59 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
           f' skipped {sum(s["skipped_s"] for s in stats):.2f} s; CPU: twins process'
           f' {twins_cpu * 100:.0f} %, feeder {feed_cpu * 100:.0f} % of one core)', flush=True)
     return all(ok)
+
+
+def transport_floor(ctx, n, duration, env, trial):
+    """
+    Return (this process, feeder) CPU fractions of n twins' ROS traffic with no twin at all.
+
+    n nodes with the twins' raw torque/speed subscriptions (polled by the same executor) and
+    their two reliable output publishers; each speed message publishes the two pre-encoded
+    outputs a window would (mesh_force, window), so this is the take + publish cost of n
+    twins at 1 kHz, fed by the same feeder process.
+    """
+    import psutil
+    import rclpy
+    from geometry_msgs.msg import TwistStamped, WrenchStamped
+    from std_msgs.msg import Float64MultiArray
+    from gear_twin.messages import ArrayEncoder, WrenchEncoder
+    from gear_twin.node import _qos
+    prefix = f'fl{trial}_'
+    b_force = WrenchEncoder('gear_mesh').encode(0, 1.0)
+    b_window = ArrayEncoder().encode(np.zeros(ArrayEncoder().length))
+    nodes = []
+    for i in range(n):
+        node = rclpy.create_node('floor', namespace=f'/{prefix}{i}', context=ctx)
+        pf = node.create_publisher(WrenchStamped, 'mesh_force', _qos('reliable', 100))
+        pw = node.create_publisher(Float64MultiArray, 'window', _qos('reliable', 100))
+
+        def window(data, pf=pf, pw=pw):
+            with pf.handle, pw.handle:
+                pf.handle.publish_raw(b_force)
+                pw.handle.publish_raw(b_window)
+        qos = _qos('sensor_data', 100)
+        node.input_subscriptions = (
+            node.create_subscription(WrenchStamped, 'torque', lambda d: None, qos, raw=True),
+            node.create_subscription(TwistStamped, 'speed', window, qos, raw=True))
+        nodes.append(node)
+    ex = twin_executor(ctx, THREADS[0])
+    for node in nodes:
+        ex.add_node(node)
+    halt = spin_thread(ex)
+    proc = subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
+                             '--duration', str(duration)], env=env, cwd=ROOT)
+    me = psutil.Process()
+    try:
+        time.sleep(min(duration - 1.5, 3.0))
+        c0, f0, w0 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
+        time.sleep(1.0)
+        c1, f1, w1 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
+        proc.wait(timeout=duration + 60)
+    finally:
+        halt()
+        for node in nodes:
+            node.destroy_node()
+    return ((c1.user + c1.system - c0.user - c0.system) / (w1 - w0), (f1 - f0) / (w1 - w0))
 
 
 def _cpu(pid):
@@ -455,8 +527,17 @@ def main():
     ap.add_argument('--threads', type=int, default=1,
                     help='TwinExecutor threads in the many-twins trial (measured: 2 is no faster,'
                     ' the Python parts take turns on the GIL)')
+    ap.add_argument('--cpu-trials', type=int, default=3,
+                    help='twin processes the CPU share is the median of')
+    ap.add_argument('--floor-twins', type=int, default=32,
+                    help='also measure the ROS traffic of this many twins with no twin'
+                    ' (0: skip)')
+    ap.add_argument('--feeder-subscribes', action='store_true',
+                    help="the many-twins feeder also subscribes to every twin's mesh_force"
+                    ' (reliable): the twins then also pay for sending it')
     opts = ap.parse_args()
     EXECUTOR[0] = opts.executor
+    SUBSCRIBE[0] = opts.feeder_subscribes
     THREADS[0] = opts.threads
     if opts.empty_sub:
         empty_subscriber(opts.prefix, opts.executor)
@@ -488,10 +569,11 @@ def main():
           f' publication mode {os.environ.get("RMW_FASTRTPS_PUBLICATION_MODE", "default")}',
           flush=True)
     try:
-        us, dyn_us = twin_block_us(gs, basis_file)
+        us, dyn_us, win_us = twin_block_us(gs, basis_file)
         print(f'Twin.advance per 1 ms block ({int(gs.model.internal_rate / 1000)} samples,'
               f' {gs.model.n_modes} modes, rated load): {us:.1f} us, of which dynamics.advance'
-              f' {dyn_us:.1f} us; load average {os.getloadavg()[0]:.2f}', flush=True)
+              f' {dyn_us:.1f} us; Twin.advance_windows (the node path) {win_us:.1f} us;'
+              f' load average {os.getloadavg()[0]:.2f}', flush=True)
         lat, st = in_process(ctx, basis_file, opts.duration)
         print(f'in-process: {lat.size} windows, latency p50 {np.percentile(lat, 50) * 1e3:.3f}'
               f' ms, p99 {np.percentile(lat, 99) * 1e3:.3f} ms, max {lat.max() * 1e3:.3f} ms;'
@@ -500,10 +582,20 @@ def main():
         print(f'  in the input callbacks: {st["compute_s_per_s"] * 100:.1f} % of a core, of'
               f' which Twin.advance {st["core_s_per_s"] * 100:.1f} % (the node layer: the rest'
               ' plus the executor)', flush=True)
-        xlat, cpu = cross_process(ctx, basis_file, opts.duration, env)
+        # The machine is shared: CPU shares of one trial vary by a few points, so the figure
+        # is the median of --cpu-trials twin processes (latencies of all of them pooled).
+        trials = [cross_process(ctx, basis_file, opts.duration, env)
+                  for _ in range(max(opts.cpu_trials, 1))]
+        xlat = np.concatenate([t[0] for t in trials])
+        cpus = sorted(t[1] for t in trials)
+        cpu = float(np.median(cpus))
         print(f'cross-process: {xlat.size} windows, latency p50'
               f' {np.percentile(xlat, 50) * 1e3:.3f} ms, p99 {np.percentile(xlat, 99) * 1e3:.3f}'
-              f' ms; twin process CPU {cpu * 100:.1f} % of one core', flush=True)
+              f' ms; twin process CPU {cpu * 100:.1f} % of one core (median of {len(cpus)}'
+              f' processes: {", ".join(f"{c * 100:.1f}" for c in cpus)} %)', flush=True)
+        _, cpu_alone = cross_process(ctx, basis_file, opts.duration, env, subscribe=False)
+        print(f'  the same twin process with nothing subscribed to its outputs:'
+              f' {cpu_alone * 100:.1f} %', flush=True)
         floor = {k: rclpy_floor(ctx, opts.duration, env, k) for k in ('single', 'twin')}
         print(f'rclpy floor: a process with two raw subscriptions and empty callbacks at 1 kHz'
               f' each uses {floor["single"] * 100:.1f} % of one core under'
@@ -511,6 +603,16 @@ def main():
               f' twin process above: {cpu * 100:.1f} %; load average {os.getloadavg()[0]:.2f}',
               flush=True)
         good = search(ctx, basis_file, opts, env, 0.0, 'default config')
+        if opts.floor_twins > 0:
+            n_fl = opts.floor_twins
+            here, feed = transport_floor(ctx, n_fl, min(opts.duration, 4.0) + 1.5, env, 0)
+            left = max(2.0 - here - feed, 0.0)
+            print(f'transport floor of {n_fl} twins (their subscriptions, takes and two'
+                  f' publishes per window, no twin): this process {here * 100:.0f} %, feeder'
+                  f' {feed * 100:.0f} % of one core; the 2 cores leave {left * 100:.0f} %'
+                  f' = {left / n_fl * 1e3:.1f} us per twin per ms for the twins themselves,'
+                  f' against {win_us:.1f} us for Twin.advance_windows alone (hot, back to'
+                  ' back)', flush=True)
         if opts.block > 0.0:
             from rclpy.parameter import Parameter
             blat, bst = in_process(ctx, basis_file, opts.duration,
