@@ -20,9 +20,9 @@ import math
 from pathlib import Path
 import time
 
-from gear_twin.dynamics import (advance, build_model, DynamicsState, ModalSet,
-                                solve_reference)
+from gear_twin.dynamics import advance, build_model, DynamicsState, ModalSet
 from gear_twin.params import load_gearset
+from gear_twin.reference import solve_reference
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

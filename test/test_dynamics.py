@@ -5,9 +5,10 @@ import math
 from gear_twin.dynamics import (advance, build_model, characteristic_polynomial,
                                 characteristic_roots, characteristic_roots_numeric,
                                 DynamicsState, MeshModel, ModalSet, paper_matrices,
-                                solve_reference, static_deflection)
+                                static_deflection)
 from gear_twin.mesh_stiffness import constant_curve, iso_mesh_stiffness, STAIRCASE_TOLERANCE
 from gear_twin.params import ConfigError, Damping, load_gearset
+from gear_twin.reference import solve_reference
 from gear_twin.resources import default_gearset_path
 import numpy as np
 import pytest
