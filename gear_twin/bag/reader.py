@@ -275,13 +275,21 @@ class _Scan:
             if op == OP_MESSAGE:
                 cid, _, t, _ = struct.unpack_from('<HIQQ', view, pos + 9)
                 yield pos, cid, t, pos + _MSG.size, end
-            elif op == OP_SCHEMA:
-                s = self._parse(Schema, view[pos + 9:end])
-                self.schemas[s.id] = s
-            elif op == OP_CHANNEL:
-                c = self._parse(Channel, view[pos + 9:end])
-                self.channels[c.id] = c
+            else:
+                self._register(op, view, pos, end)
             pos = end
+
+    def _register(self, op, view, pos, end):
+        """Keep a Schema or Channel record at view[pos:end]; return True if it was one."""
+        if op == OP_SCHEMA:
+            s = self._parse(Schema, view[pos + 9:end])
+            self.schemas[s.id] = s
+        elif op == OP_CHANNEL:
+            c = self._parse(Channel, view[pos + 9:end])
+            self.channels[c.id] = c
+        else:
+            return False
+        return True
 
     def chunks(self):
         """
@@ -354,12 +362,8 @@ class _Scan:
                 pos = p
                 yield 'chunk', data, (index or None)
                 continue
-            if op == OP_SCHEMA:
-                s = self._parse(Schema, view[pos + 9:end])
-                self.schemas[s.id] = s
-            elif op == OP_CHANNEL:
-                c = self._parse(Channel, view[pos + 9:end])
-                self.channels[c.id] = c
+            if self._register(op, view, pos, end):
+                pass
             elif op == OP_MESSAGE:
                 yield 'message', bytes(view[pos:end]), None
             elif op in (OP_DATA_END, OP_FOOTER):
@@ -398,6 +402,17 @@ class _Scan:
             pos += 9 + length
 
 
+def _selected(report, topic, topics):
+    """Count a message of topic (None: no channel for it) in report; True: yield it."""
+    if topic is None:
+        report.orphan_messages += 1
+        return False
+    if topics is not None and topic not in topics:
+        return False
+    report.messages += 1
+    return True
+
+
 def _mcap_messages(path, report, topics):
     scan = _Scan(path, report)
     for kind, data, _ in scan.chunks():
@@ -412,13 +427,8 @@ def _mcap_messages(path, report, topics):
                 records = []
         for cid, t, payload in records:
             topic, type_name = scan.type_of(cid)
-            if topic is None:
-                report.orphan_messages += 1
-                continue
-            if topics is not None and topic not in topics:
-                continue
-            report.messages += 1
-            yield topic, type_name, payload, int(t)
+            if _selected(report, topic, topics):
+                yield topic, type_name, payload, int(t)
 
 
 def _db3_messages(path, report, topics):
@@ -437,13 +447,8 @@ def _db3_messages(path, report, topics):
         rows = con.execute('SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp')
         for tid, t, data in rows:
             name, typ = types.get(tid, (None, None))
-            if name is None:
-                report.orphan_messages += 1
-                continue
-            if topics is not None and name not in topics:
-                continue
-            report.messages += 1
-            yield name, typ, bytes(data), int(t)
+            if _selected(report, name, topics):
+                yield name, typ, bytes(data), int(t)
         report.bytes_used += path.stat().st_size
     except sqlite3.DatabaseError as exc:
         report.problems.append(f'{path.name}: {exc}')
