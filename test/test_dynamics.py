@@ -512,12 +512,15 @@ spec = importlib.util.spec_from_file_location('bench_node', sys.argv[1])
 mod = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(mod)
 gs = load_gearset(default_gearset_path())
-twin = Twin(gs, mod.synthetic_basis(gs, 20))
-twin.state.reset(torque=gs.rating.torque)
-n = 2500
-out = dynamics.advance(twin.model, twin.state, np.full(n, gs.rating.torque),
-                       np.full(n, gs.rating.speed))
-np.save(sys.argv[2], np.vstack([out.force_dynamic, out.modal_q.T]))
+cases = [(gs, np.full(2500, gs.rating.torque), np.full(2500, gs.rating.speed)),
+         (gs.with_model(backlash=50e-6, transmission_error=[1.0e-6, 3.0e-7]),
+          np.full(10000, 0.3 * gs.rating.torque), np.linspace(2000.0, 6000.0, 10000) * np.pi / 30)]
+for i, (g, torque, speed) in enumerate(cases):
+    twin = Twin(g, mod.synthetic_basis(g, 20))
+    twin.state.reset(torque=torque[0], speed=speed[0])
+    out = dynamics.advance(twin.model, twin.state, torque, speed)
+    np.save(sys.argv[2] + str(i) + '.npy', np.vstack([out.force_dynamic, out.contact,
+                                                     out.modal_q.T]))
 """
 
 
@@ -527,8 +530,9 @@ def test_kernel_on_a_baseline_x86_64_build_equals_the_host_build(tmp_path):
 
     Its floating-point contraction differs: 1 - nu / span of a participation node just before
     the piece end rounded to exactly 0 there and the kink term divided by it (ZeroDivisionError
-    after 45 blocks of the 20-mode basis); fixed by computing (span - nu) / span. Runs in a
-    subprocess with its own numba cache (~13 s to compile).
+    after 45 blocks of the 20-mode basis); fixed by computing (span - nu) / span. Cases: the
+    rated point, and 50 um backlash with two STE harmonics through a speed ramp (~440 contact
+    changes, which must all agree). Runs in a subprocess with its own numba cache (~13 s).
     """
     import os
     from pathlib import Path
@@ -540,13 +544,16 @@ def test_kernel_on_a_baseline_x86_64_build_equals_the_host_build(tmp_path):
                                       'NUMBA_CACHE_DIR': str(tmp_path / 'cache')}),
                         ('host', {})):
         env = dict(os.environ, **extra)
-        target = tmp_path / f'{name}.npy'
+        target = tmp_path / name
         proc = subprocess.run([sys.executable, '-c', _BASELINE_SCRIPT, str(bench), str(target)],
                               env=env, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr[-2000:]
-        results[name] = np.load(target, allow_pickle=False)
-    base, host = results['baseline'], results['host']
-    assert base.shape == host.shape == (21, 2500)
-    assert np.all(np.isfinite(base))
-    scale = np.max(np.abs(host), axis=1, keepdims=True)
-    assert np.max(np.abs(base - host) / scale) < 1e-9
+        results[name] = [np.load(f'{target}{i}.npy', allow_pickle=False) for i in range(2)]
+    for case, (base, host) in enumerate(zip(results['baseline'], results['host'])):
+        assert base.shape == host.shape and base.shape[0] == 22
+        assert np.all(np.isfinite(base))
+        assert np.array_equal(base[1], host[1])             # contact state, sample by sample
+        if case == 1:
+            assert 100 < np.count_nonzero(np.diff(host[1])) < 5000
+        scale = np.max(np.abs(host), axis=1, keepdims=True)
+        assert np.max(np.abs(base - host) / np.where(scale > 0, scale, 1.0)) < 1e-9
