@@ -389,11 +389,7 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
     for t in twins:
         ex.add_node(t)
     halt = spin_thread(ex)
-    import psutil
-    proc = subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
-                             '--duration', str(duration)]
-                            + (['--feeder-subscribes'] if SUBSCRIBE[0] else []), env=env, cwd=ROOT)
-    me = psutil.Process()
+    proc = _spawn_feeder(n, prefix, duration, env)
     try:
         # CPU of this process (the twins) and of the feeder over 1 s of steady feeding: from
         # 0.5 s after every twin published its first window (the feeder waits for discovery).
@@ -402,9 +398,7 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
                 min(t.status()['windows_published'] for t in twins) == 0:
             time.sleep(0.05)
         time.sleep(0.5)
-        c0, f0, w0 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
-        time.sleep(1.0)
-        c1, f1, w1 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
+        twins_cpu, feed_cpu = _cpu_shares(proc.pid)
         proc.wait(timeout=duration + 60)
         time.sleep(0.3)
         stats = [t.status() for t in twins]
@@ -417,8 +411,6 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
           and s['windows_published'] >= 0.95 * expected for s in stats]
     worst = max(s['lag_s'] for s in stats)
     least = min(s['windows_published'] for s in stats)
-    twins_cpu = (c1.user + c1.system - c0.user - c0.system) / (w1 - w0)
-    feed_cpu = (f1 - f0) / (w1 - w0)
     print(f'  {n:3d} twins: {"real time" if all(ok) else "NOT real time"}'
           f' (worst lag {worst * 1e3:.1f} ms, fewest windows {least}/{expected:.0f},'
           f' skipped {sum(s["skipped_s"] for s in stats):.2f} s; CPU: twins process'
@@ -435,7 +427,6 @@ def transport_floor(ctx, n, duration, env, trial):
     outputs a window would (mesh_force, window), so this is the take + publish cost of n
     twins at 1 kHz, fed by the same feeder process.
     """
-    import psutil
     import rclpy
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from std_msgs.msg import Float64MultiArray
@@ -463,19 +454,32 @@ def transport_floor(ctx, n, duration, env, trial):
     for node in nodes:
         ex.add_node(node)
     halt = spin_thread(ex)
-    proc = subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
-                             '--duration', str(duration)], env=env, cwd=ROOT)
-    me = psutil.Process()
+    proc = _spawn_feeder(n, prefix, duration, env)
     try:
         time.sleep(min(duration - 1.5, 3.0))
-        c0, f0, w0 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
-        time.sleep(1.0)
-        c1, f1, w1 = me.cpu_times(), _cpu(proc.pid), time.monotonic()
+        shares = _cpu_shares(proc.pid)
         proc.wait(timeout=duration + 60)
     finally:
         halt()
         for node in nodes:
             node.destroy_node()
+    return shares
+
+
+def _spawn_feeder(n, prefix, duration, env):
+    """Start the feeder process for n twins in namespaces prefix0.. (see feeder)."""
+    return subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
+                             '--duration', str(duration)]
+                            + (['--feeder-subscribes'] if SUBSCRIBE[0] else []), env=env, cwd=ROOT)
+
+
+def _cpu_shares(feeder_pid, seconds=1.0):
+    """Return (this process, feeder) CPU fractions of one core over the next seconds."""
+    import psutil
+    me = psutil.Process()
+    c0, f0, w0 = me.cpu_times(), _cpu(feeder_pid), time.monotonic()
+    time.sleep(seconds)
+    c1, f1, w1 = me.cpu_times(), _cpu(feeder_pid), time.monotonic()
     return ((c1.user + c1.system - c0.user - c0.system) / (w1 - w0), (f1 - f0) / (w1 - w0))
 
 
