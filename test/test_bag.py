@@ -15,6 +15,7 @@ import subprocess
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from gear_twin import bag
+from gear_twin.bag import writer
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
@@ -243,8 +244,8 @@ def test_write_blocks_is_byte_identical_to_mcap_encoder(tmp_path):
                 for i in range(40)]
     t = T0 + np.arange(40) * 1000
     block = bag.MessageBlock.from_payloads('/x', '', t, payloads)
-    records, offsets = bag._pack_messages(np.full(40, 3, np.uint16), t, block.buf,
-                                          block.start, block.size)
+    records, offsets = writer._pack_messages(np.full(40, 3, np.uint16), t, block.buf,
+                                             block.start, block.size)
     ref = RecordBuilder()
     for ti, p in zip(t, payloads):
         Message(channel_id=3, log_time=int(ti), data=p, publish_time=int(ti),
@@ -392,7 +393,7 @@ def test_unwritable_path_sets_error_and_never_raises(tmp_path):
 def test_full_disk_reported_recovered_and_data_kept(tmp_path, monkeypatch):
     """ENOSPC simulated under the file writer; the real tmpfs case is the next test."""
     budget = {'bytes': 30_000}
-    real = bag._McapFile._write
+    real = writer._McapFile._write
 
     def limited(self, data):
         if budget['bytes'] < len(data):
@@ -400,7 +401,7 @@ def test_full_disk_reported_recovered_and_data_kept(tmp_path, monkeypatch):
         budget['bytes'] -= len(data)
         real(self, data)
 
-    monkeypatch.setattr(bag._McapFile, '_write', limited)
+    monkeypatch.setattr(writer._McapFile, '_write', limited)
     rec = bag.BagRecorder(tmp_path / 'full', background=False, chunk_bytes=4096,
                           retry_period=0.01)
     rec.add_topic('/torque', WrenchStamped, qos_profile_sensor_data)

@@ -35,7 +35,6 @@ from gear_twin.bag.reader import (bag_files, bag_topics, concat_blocks, iter_blo
                                   MessageBlock, read_messages, read_metadata, ReadReport,
                                   reindex, repair_mcap, TopicInfo)
 from gear_twin.bag.recorder import BagRecorder
-from gear_twin.bag.writer import _McapFile, _pack_messages   # noqa: F401 -- for the tests
 
 __all__ = [
     'BagRecorder', 'COMPRESSIONS', 'MAGIC', 'MAX_CHANNELS', 'METADATA_VERSION', 'MessageBlock',
