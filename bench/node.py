@@ -385,11 +385,7 @@ def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
     twins = [TwinNode(context=ctx, namespace=f'{prefix}{i}', parameter_overrides=[
         Parameter('basis_file', value=basis_file), Parameter('diagnostics_period', value=60.0),
         Parameter('compute_block', value=float(block))]) for i in range(n)]
-    ex = twin_executor(ctx, THREADS[0])
-    for t in twins:
-        ex.add_node(t)
-    halt = spin_thread(ex)
-    proc = _spawn_feeder(n, prefix, duration, env)
+    halt, proc = _spin_fed(ctx, twins, prefix, duration, env)
     try:
         # CPU of this process (the twins) and of the feeder over 1 s of steady feeding: from
         # 0.5 s after every twin published its first window (the feeder waits for discovery).
@@ -450,11 +446,7 @@ def transport_floor(ctx, n, duration, env, trial):
             node.create_subscription(WrenchStamped, 'torque', lambda d: None, qos, raw=True),
             node.create_subscription(TwistStamped, 'speed', window, qos, raw=True))
         nodes.append(node)
-    ex = twin_executor(ctx, THREADS[0])
-    for node in nodes:
-        ex.add_node(node)
-    halt = spin_thread(ex)
-    proc = _spawn_feeder(n, prefix, duration, env)
+    halt, proc = _spin_fed(ctx, nodes, prefix, duration, env)
     try:
         time.sleep(min(duration - 1.5, 3.0))
         shares = _cpu_shares(proc.pid)
@@ -466,11 +458,20 @@ def transport_floor(ctx, n, duration, env, trial):
     return shares
 
 
-def _spawn_feeder(n, prefix, duration, env):
-    """Start the feeder process for n twins in namespaces prefix0.. (see feeder)."""
-    return subprocess.Popen([sys.executable, __file__, '--feed', str(n), '--prefix', prefix,
-                             '--duration', str(duration)]
+def _spin_fed(ctx, nodes, prefix, duration, env):
+    """
+    Spin nodes (namespaces prefix0..) on the twins' executor, fed by a feeder process.
+
+    Return (halt, feeder process): halt() stops the executor (see spin_thread).
+    """
+    ex = twin_executor(ctx, THREADS[0])
+    for node in nodes:
+        ex.add_node(node)
+    halt = spin_thread(ex)
+    proc = subprocess.Popen([sys.executable, __file__, '--feed', str(len(nodes)), '--prefix',
+                             prefix, '--duration', str(duration)]
                             + (['--feeder-subscribes'] if SUBSCRIBE[0] else []), env=env, cwd=ROOT)
+    return halt, proc
 
 
 def _cpu_shares(feeder_pid, seconds=1.0):
