@@ -224,25 +224,35 @@ def cross_process(ctx, basis_file, duration, env, block=0.0, subscribe=True):
 
     subscribe False: nothing subscribes to the twin's outputs (no latencies then).
     """
+    cmd = [sys.executable, '-m', 'gear_twin.node', '--ros-args', '-r', '__ns:=/xp', '-p',
+           f'basis_file:={basis_file}', '-p', f'compute_block:={float(block)!r}',
+           '--log-level', 'warn', '--', '--executor', EXECUTOR[0]]
+    return _drive_process(ctx, cmd, '/xp', duration, env, subscribe, 'twin process')
+
+
+def _drive_process(ctx, cmd, ns, duration, env, subscribe, what):
+    """
+    Start cmd, feed its namespace ns at 1 kHz; return (latencies (s), its CPU share of a core).
+
+    The CPU share is taken over duration s of steady input after 1 s of warm-up; latencies (only
+    with subscribe) are those of the mesh_force windows in that time.
+    """
     import psutil
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from gear_twin.params import load_gearset
     from gear_twin.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
-    proc = subprocess.Popen(
-        [sys.executable, '-m', 'gear_twin.node', '--ros-args', '-r', '__ns:=/xp', '-p',
-         f'basis_file:={basis_file}', '-p', f'compute_block:={float(block)!r}',
-         '--log-level', 'warn', '--', '--executor', EXECUTOR[0]], env=env, cwd=ROOT)
-    node = rclpy.create_node('bench_xp', context=ctx)
-    probe = Probe(node, '/xp', subscribe=subscribe)
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT)
+    node = rclpy.create_node('bench_driver', context=ctx)
+    probe = Probe(node, ns, record=subscribe, subscribe=subscribe)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     halt = spin_thread(ex)
     enc = Encoder()
     try:
         if not wait_matched(probe, timeout=30.0):
-            raise RuntimeError('twin process did not subscribe within 30 s')
+            raise RuntimeError(f'{what} did not subscribe within 30 s')
         p = psutil.Process(proc.pid)
         pace(1.0, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
         c0, w0 = p.cpu_times(), time.monotonic()
@@ -285,37 +295,8 @@ def empty_subscriber(prefix, kind):
 
 def rclpy_floor(ctx, duration, env, kind):
     """Return the CPU fraction of one core of a process doing only rclpy's 2 kHz dispatch."""
-    import psutil
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
-    rated = load_gearset(default_gearset_path()).rating
-    proc = subprocess.Popen([sys.executable, __file__, '--empty-sub', '--prefix', '/floor',
-                             '--executor', kind], env=env, cwd=ROOT)
-    node = rclpy.create_node('bench_floor', context=ctx)
-    probe = Probe(node, '/floor', record=False)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    halt = spin_thread(ex)
-    enc = Encoder()
-    try:
-        if not wait_matched(probe, timeout=30.0):
-            raise RuntimeError('empty subscriber did not subscribe within 30 s')
-        p = psutil.Process(proc.pid)
-        pace(1.0, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
-        c0, w0 = p.cpu_times(), time.monotonic()
-        pace(duration, 1000.0, lambda k, s: probe.send(enc, s, rated.torque, rated.speed))
-        c1, w1 = p.cpu_times(), time.monotonic()
-    finally:
-        halt()
-        node.destroy_node()
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    return (c1.user + c1.system - c0.user - c0.system) / (w1 - w0)
+    cmd = [sys.executable, __file__, '--empty-sub', '--prefix', '/floor', '--executor', kind]
+    return _drive_process(ctx, cmd, '/floor', duration, env, False, 'empty subscriber')[1]
 
 
 def twin_block_us(gs, basis_file, n_blocks=2000):
