@@ -202,7 +202,9 @@ def _damage_update(teeth, stress, stack, depth, cand, direction, started, touche
             if teeth[k, j] < 0 or teeth[k, j] >= n_teeth:
                 return -1.0              # state untouched: the caller raises
     # The samples go straight into the four-point states (the body of _feed, pair 0 then
-    # pair 1 of each sample), without staging (channel, value) copies.
+    # pair 1 of each sample), without staging (channel, value) copies. Written out here on
+    # purpose: the same step as an inline='always' helper shared with _feed made the twin's
+    # compiled pipeline 7.7 -> 29 us per 1 ms window (bench/twin_fast.py, measured).
     cap = 2 * teeth.shape[0] + n_teeth + 2
     if out_range.shape[0] < cap or out_max.shape[0] < cap or out_channel.shape[0] < cap:
         return -2.0
