@@ -20,9 +20,9 @@ import math
 from pathlib import Path
 import time
 
-from gear_twin.dynamics import advance, build_model, DynamicsState, ModalSet
-from gear_twin.params import load_gearset
-from gear_twin.reference import solve_reference
+from gear_twin.model.dynamics import advance, build_model, DynamicsState, ModalSet
+from gear_twin.model.params import load_gearset
+from gear_twin.model.reference import solve_reference
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,12 +174,12 @@ def pair_model_section(gearset, model, torque, speed, block, t_twin, duration):
     table cells a step crosses (each is a piece with its own modal quadrature); (3) the pair
     kernel against solve_ivp on the ltca table (solve_pair_reference), 20 ms of the case.
     """
-    from gear_twin.dynamics import with_pairs
-    from gear_twin.geometry import pair_geometry
-    from gear_twin.mesh_stiffness import iso_mesh_stiffness
-    from gear_twin.pairs import square_wave_pairs
-    from gear_twin.reference import solve_pair_reference
-    from gear_twin.tooth_contact import pair_table
+    from gear_twin.model.dynamics import with_pairs
+    from gear_twin.model.geometry import pair_geometry
+    from gear_twin.model.mesh_stiffness import iso_mesh_stiffness
+    from gear_twin.model.pairs import square_wave_pairs
+    from gear_twin.model.reference import solve_pair_reference
+    from gear_twin.model.tooth_contact import pair_table
 
     geom = pair_geometry(gearset)
     square = with_pairs(model, square_wave_pairs(geom, iso_mesh_stiffness(gearset, geom)))

@@ -2,12 +2,12 @@
 Benchmark: a fleet of generated bags on a Dask LocalCluster against the same replays in series.
 
 1. Writes ``--bags`` bags (default 8) of ``--seconds`` (default 300 s) of 1 kHz torque and speed
-   each: the test drive cycle (gear_twin.drive) at a different load per bag, in rig folders.
-2. Peer, in the same run: the same task function (gear_twin.fleet.replay_task, i.e. replay_bag
+   each: the test drive cycle (gear_twin.ros.drive) at a different load per bag, in rig folders.
+2. Peer, in the same run: the same task function (gear_twin.bag.fleet.replay_task, i.e. replay_bag
    with the fleet's observer) over every bag one after the other in this process: serial_s.
 3. The fleet: fleet.local_cluster(W) (LocalCluster of W processes, one thread each), the workers
    warmed up first (twin kernels loaded: the start-up is reported, not counted), then
-   gear_twin.fleet.run_fleet over the folder (hashing, model plugin, tasks, Parquet): wall_s.
+   gear_twin.bag.fleet.run_fleet over the folder (hashing, model plugin, tasks, Parquet): wall_s.
 4. Checks every row against the serial row bit for bit, and reports what bounds the speed-up:
    the workers' busy share (task wall time / (W x wall_s)), the tasks' CPU share (CPU / wall:
    below 1 when other processes take the cores) and the serial replay's own CPU use (its
@@ -29,10 +29,10 @@ import sys
 import tempfile
 import time
 
-from gear_twin import fleet
-from gear_twin.drive import drive_cycle
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.bag import fleet
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.ros.drive import drive_cycle
 import numpy as np
 
 T0 = 1_765_000_000_000_000_000

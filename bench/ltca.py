@@ -32,13 +32,13 @@ import time
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from gear_twin import tooth_contact as tc  # noqa: E402
 from gear_twin.fe.export import _inp_real, TET10_TO_ABAQUS  # noqa: E402
-from gear_twin.geometry import pair_geometry  # noqa: E402
-from gear_twin.iso6336 import rate_gearset  # noqa: E402
-from gear_twin.params import load_gearset  # noqa: E402
-from gear_twin.precompute import build_basis  # noqa: E402
-from gear_twin.resources import config_path  # noqa: E402
+from gear_twin.fe.precompute import build_basis  # noqa: E402
+from gear_twin.model import tooth_contact as tc  # noqa: E402
+from gear_twin.model.geometry import pair_geometry  # noqa: E402
+from gear_twin.model.iso6336 import rate_gearset  # noqa: E402
+from gear_twin.model.params import load_gearset  # noqa: E402
+from gear_twin.model.resources import config_path  # noqa: E402
 from modal import ensure_ccx  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -199,7 +199,7 @@ def run_position(exe, workdir, name, threads):
 
 def twin_dynamic_factors(gearset, basis):
     """Peak dynamic factor at 100 rpm and at the rated speed with the ltca pair model."""
-    from gear_twin.ltca_tool import dynamic_factor_vs_speed
+    from gear_twin.model.ltca import dynamic_factor_vs_speed
     k = dynamic_factor_vs_speed(gearset, [100.0 * math.pi / 30.0, gearset.rating.speed], basis)
     return float(k[0]), float(k[1])
 

@@ -34,12 +34,12 @@ import sys
 import tempfile
 import time
 
-from gear_twin.cyclic_precompute import build_cyclic_basis
 from gear_twin.fe import cyclic
+from gear_twin.fe.cyclic_precompute import build_cyclic_basis
+from gear_twin.fe.precompute import build_basis, mode_table
 from gear_twin.fe.sector import pair_ring_mesh
-from gear_twin.params import load_gearset
-from gear_twin.precompute import build_basis, mode_table
-from gear_twin.resources import config_path
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import config_path
 import numpy as np
 
 

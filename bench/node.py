@@ -6,7 +6,7 @@ Benchmark of TwinNode: latency, CPU share and how many twins one process keeps r
    to ``mesh_force`` (on the executor's fast path too) run in the same
    process; latency is the receive time of the window ending at stamp s minus the publish
    time of the speed message stamped s (the input that makes the window computable).
-2. Cross-process latency and CPU: the twin runs as ``python -m gear_twin.node`` in a second
+2. Cross-process latency and CPU: the twin runs as ``python -m gear_twin.ros.node`` in a second
    process; the CPU share of one core is that process's user + system time over wall time
    (psutil) during steady 1 kHz input, 50 kHz internal rate, 20 body modes, with this process
    subscribed to its ``mesh_force`` (reliable); the median of --cpu-trials such processes.
@@ -52,7 +52,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 MS = 1_000_000
-EXECUTOR = ['twin']    # executor of the twins: 'twin' (gear_twin.node.TwinExecutor) or 'single'
+EXECUTOR = ['twin']    # executor of the twins: 'twin' (the node's TwinExecutor) or 'single'
 THREADS = [1]          # TwinExecutor threads for the many-twins trial (--threads)
 SUBSCRIBE = [False]    # the feeder also takes every twin's mesh_force (--feeder-subscribes)
 
@@ -60,7 +60,7 @@ SUBSCRIBE = [False]    # the feeder also takes every twin's mesh_force (--feeder
 def twin_executor(ctx, threads=1):
     """Return the executor the twins run under (--executor, threads for TwinExecutor)."""
     from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.node import TwinExecutor
+    from gear_twin.ros.node import TwinExecutor
     if EXECUTOR[0] == 'single':
         return SingleThreadedExecutor(context=ctx)
     return TwinExecutor(context=ctx, threads=threads)
@@ -68,9 +68,9 @@ def twin_executor(ctx, threads=1):
 
 def synthetic_basis(gs, n_modes=20, n_s=21, n_p=200, n_v=64):
     """Return a ModalBasis of the right shapes and magnitudes for timing (not for physics)."""
-    from gear_twin.basis import fe_hash, FORMAT_VERSION, ModalBasis
-    from gear_twin.geometry import pair_geometry
-    from gear_twin.mesh_stiffness import iso_mesh_stiffness
+    from gear_twin.fe.basis import fe_hash, FORMAT_VERSION, ModalBasis
+    from gear_twin.model.geometry import pair_geometry
+    from gear_twin.model.mesh_stiffness import iso_mesh_stiffness
     g = pair_geometry(gs)
     rng = np.random.default_rng(7)
     s = np.linspace(0.0, g.path_of_contact, n_s)
@@ -127,7 +127,7 @@ class Probe:
 
     def __init__(self, node, ns, record=True, subscribe=True):
         from geometry_msgs.msg import TwistStamped, WrenchStamped
-        from gear_twin.node import _qos
+        from gear_twin.ros.node import _qos
         qos = _qos('sensor_data', 100)
         self.pt = node.create_publisher(WrenchStamped, f'{ns}/torque', qos)
         self.ps = node.create_publisher(TwistStamped, f'{ns}/speed', qos)
@@ -202,9 +202,9 @@ def in_process(ctx, basis_file, duration, block=()):
     """Return latencies (s) with the twin and the probe in this process."""
     import rclpy
     from rclpy.parameter import Parameter
-    from gear_twin.node import TwinNode
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
+    from gear_twin.ros.node import TwinNode
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
     twin = TwinNode(context=ctx, namespace='lat', parameter_overrides=[
         Parameter('basis_file', value=basis_file)] + list(block))
@@ -235,7 +235,7 @@ def cross_process(ctx, basis_file, duration, env, block=0.0, subscribe=True):
 
     subscribe False: nothing subscribes to the twin's outputs (no latencies then).
     """
-    cmd = [sys.executable, '-m', 'gear_twin.node', '--ros-args', '-r', '__ns:=/xp', '-p',
+    cmd = [sys.executable, '-m', 'gear_twin.ros.node', '--ros-args', '-r', '__ns:=/xp', '-p',
            f'basis_file:={basis_file}', '-p', f'compute_block:={float(block)!r}',
            '--log-level', 'warn', '--', '--executor', EXECUTOR[0]]
     return _drive_process(ctx, cmd, '/xp', duration, env, subscribe, 'twin process')
@@ -251,8 +251,8 @@ def _drive_process(ctx, cmd, ns, duration, env, subscribe, what):
     import psutil
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT)
     node = rclpy.create_node('bench_driver', context=ctx)
@@ -291,8 +291,8 @@ def start_to_output(ctx, basis_file, env, timeout=900.0):
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
     node = rclpy.create_node('bench_start', context=ctx)
     probe = Probe(node, '/start', record=False)
@@ -314,7 +314,7 @@ def start_to_output(ctx, basis_file, env, timeout=900.0):
     th = threading.Thread(target=rig, daemon=True)
     th.start()
     time.sleep(0.5)
-    cmd = [sys.executable, '-m', 'gear_twin.node', '--ros-args', '-r', '__ns:=/start', '-p',
+    cmd = [sys.executable, '-m', 'gear_twin.ros.node', '--ros-args', '-r', '__ns:=/start', '-p',
            f'basis_file:={basis_file}', '--log-level', 'warn']
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT)
@@ -349,9 +349,9 @@ def lost_detection(ctx, duration, seed=5):
     import rclpy
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from rclpy.parameter import Parameter
-    from gear_twin.node import _qos, TwinNode
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
+    from gear_twin.ros.node import _qos, TwinNode
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
     twin = TwinNode(context=ctx, namespace='loss', parameter_overrides=[
         Parameter('input_qos', value='reliable'), Parameter('input_qos_depth', value=5000),
@@ -424,7 +424,7 @@ def empty_subscriber(prefix, kind):
     import rclpy
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.node import _qos, TwinExecutor
+    from gear_twin.ros.node import _qos, TwinExecutor
     rclpy.init()
     node = rclpy.create_node('bench_empty', namespace=prefix)
     qos = _qos('sensor_data', 100)
@@ -448,9 +448,9 @@ def rclpy_floor(ctx, duration, env, kind):
 
 def twin_block_us(gs, basis_file, n_blocks=2000):
     """Return (Twin.advance, dynamics.advance, Twin.advance_windows) us per 50-sample block."""
-    from gear_twin.basis import load_basis
-    from gear_twin.dynamics import advance
-    from gear_twin.twin import Twin
+    from gear_twin.fe.basis import load_basis
+    from gear_twin.model.dynamics import advance
+    from gear_twin.twin.twin import Twin
     twin = Twin(gs, load_basis(basis_file))
     twin.reset(torque=gs.rating.torque)
     steps = int(round(gs.model.internal_rate / 1000.0))
@@ -475,8 +475,8 @@ def twin_block_us(gs, basis_file, n_blocks=2000):
 def feeder(n, prefix, duration, start_ns):
     """Feeder process: publish 1 kHz torque + speed to n twins (namespaces prefix0..)."""
     import rclpy
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
     rclpy.init()
     node = rclpy.create_node('bench_feeder')
@@ -508,7 +508,7 @@ def feeder(n, prefix, duration, start_ns):
 def twins_trial(ctx, n, basis_file, duration, env, trial, block=0.0):
     """Return True when n twins in this process keep real time at 1 kHz input each."""
     from rclpy.parameter import Parameter
-    from gear_twin.node import TwinNode
+    from gear_twin.ros.node import TwinNode
     prefix = f'rt{trial}_'
     twins = [TwinNode(context=ctx, namespace=f'{prefix}{i}', parameter_overrides=[
         Parameter('basis_file', value=basis_file), Parameter('diagnostics_period', value=60.0),
@@ -554,8 +554,8 @@ def transport_floor(ctx, n, duration, env, trial):
     import rclpy
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from std_msgs.msg import Float64MultiArray
-    from gear_twin.messages import ArrayEncoder, WrenchEncoder
-    from gear_twin.node import _qos
+    from gear_twin.bag.messages import ArrayEncoder, WrenchEncoder
+    from gear_twin.ros.node import _qos
     prefix = f'fl{trial}_'
     b_force = WrenchEncoder('gear_mesh').encode(0, 1.0)
     b_window = ArrayEncoder().encode(np.zeros(ArrayEncoder().length))
@@ -683,9 +683,9 @@ def main():
         return
     import rclpy
     from rclpy.context import Context
-    from gear_twin.basis import save_basis
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
+    from gear_twin.fe.basis import save_basis
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
     gs = load_gearset(default_gearset_path())
     tmp = tempfile.TemporaryDirectory()
     basis_file = opts.basis

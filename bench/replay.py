@@ -8,7 +8,7 @@ Benchmark: replay one hour of 1 kHz torque and speed (7.2 M messages) through th
    AnyReader (messages per second over the first 500 k messages), against gear_twin.bag's bulk
    reader + vectorised CDR decode over the whole bag; and the twin core alone (grid steps per
    second, Twin.advance on precomputed inputs), the floor for any replay.
-3. Replays the bag with gear_twin.replay.replay_bag: twin at the gear set's internal rate
+3. Replays the bag with gear_twin.bag.replay.replay_bag: twin at the gear set's internal rate
    (default config: 50 kHz, 180 M steps), outputs at 100 Hz windows (mesh_force + window with
    instant/peak/min/mean), output bag = the 7.2 M inputs + 720 k outputs.
 
@@ -25,9 +25,10 @@ import sys
 import tempfile
 import time
 
-from gear_twin import bag, replay
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin import bag
+from gear_twin.bag import replay
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 from rclpy.serialization import serialize_message
@@ -114,7 +115,7 @@ def bulk_decode(directory):
 
 
 def twin_only(gearset, seconds=20.0):
-    from gear_twin.twin import Twin
+    from gear_twin.twin.twin import Twin
     twin = Twin(gearset)
     rate = twin.rate
     n = int(seconds * rate)

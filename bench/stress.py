@@ -1,7 +1,7 @@
 """
 Per-sample stress estimate throughput: sigma_F pinion + wheel + sigma_H with 20 body modes.
 
-Compares the tabulated, compiled estimator (gear_twin.stress.estimate) with a naive reference
+Compares the tabulated, compiled estimator (gear_twin.model.stress.estimate) with a naive reference
 that evaluates the same formulas sample by sample in Python (np.interp on the basis arrays,
 one interpolation per mode and pair), checks they agree, and prints the throughput.
 Uses a real basis with --basis FILE, else a synthetic 20-mode basis with the paper pair's
@@ -14,11 +14,11 @@ import math
 import time
 from types import SimpleNamespace
 
-from gear_twin.geometry import pair_geometry
-from gear_twin.iso6336 import root_stress_per_newton
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.stress import basis_tables, estimate
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.iso6336 import root_stress_per_newton
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.model.stress import basis_tables, estimate
 import numpy as np
 
 
@@ -91,7 +91,7 @@ def main():
     args = ap.parse_args()
     gearset = load_gearset(default_gearset_path())
     if args.basis:
-        from gear_twin.basis import load_basis
+        from gear_twin.fe.basis import load_basis
         basis = load_basis(args.basis)
         source = args.basis
     else:

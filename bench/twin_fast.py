@@ -55,11 +55,11 @@ def main(argv=None):
     ap.add_argument('--repeats', type=int, default=7)
     args = ap.parse_args(argv)
 
-    from gear_twin import dynamics
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
-    from gear_twin.twin import Twin
-    from gear_twin.windows import window_values
+    from gear_twin.model import dynamics
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
+    from gear_twin.twin.twin import Twin
+    from gear_twin.twin.windows import window_values
 
     gs_default = load_gearset(default_gearset_path())
     gs = gs_default.with_model(stiffness_model='square_wave')   # the compiled pipeline's case

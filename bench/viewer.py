@@ -1,4 +1,4 @@
-"""Rerun logging throughput of gear_twin.viewer.RerunLogger for a 1e6-sample TwinBlock."""
+"""Rerun logging throughput of gear_twin.viz.viewer.RerunLogger for a 1e6-sample TwinBlock."""
 
 import math
 from pathlib import Path
@@ -7,10 +7,10 @@ import tempfile
 import time
 from types import SimpleNamespace
 
-from gear_twin.geometry import pair_geometry
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.viewer import RerunLogger, SERIES
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.viz.viewer import RerunLogger, SERIES
 import numpy as np
 import rerun as rr
 
@@ -46,7 +46,7 @@ def main():
     gearset = load_gearset(default_gearset_path())
     basis = None
     if len(sys.argv) > 1:
-        from gear_twin.basis import load_basis
+        from gear_twin.fe.basis import load_basis
         basis = load_basis(sys.argv[1])
     n = 1_000_000
     data = block(gearset, n)

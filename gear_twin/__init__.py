@@ -5,9 +5,9 @@ The numerical core (params, geometry, mesh stiffness, dynamics, FE, stress, fati
 package; the ROS 2 node, bag and rerun layers are thin wrappers over it.
 """
 
-from gear_twin.geometry import pair_geometry, PairGeometry
-from gear_twin.params import (ConfigError, Damping, Gear, GearSet, load_gearset, Material,
-                              ModelOptions, Rating, Web)
+from gear_twin.model.geometry import pair_geometry, PairGeometry
+from gear_twin.model.params import (ConfigError, Damping, Gear, GearSet, load_gearset, Material,
+                                    ModelOptions, Rating, Web)
 
 __all__ = ['ConfigError', 'Damping', 'Gear', 'GearSet', 'load_gearset', 'Material',
            'ModelOptions', 'pair_geometry', 'PairGeometry', 'Rating', 'Web']

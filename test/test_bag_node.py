@@ -149,9 +149,9 @@ def warm_kernels():
     input, which takes 10-30 s on a fresh clone (or after an edit of the core) under load.
     Same gear set, no basis, same block length and input values as the node below.
     """
-    from gear_twin.node import make_core
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
+    from gear_twin.ros.node import make_core
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
     gearset = load_gearset(default_gearset_path())
     core = make_core(gearset, None, 0.10)
     n = int(round(gearset.model.internal_rate / OUTPUT_RATE))
@@ -288,7 +288,7 @@ def test_node_recording_survives_kill_and_term(tmp_path, sig, split, warm_kernel
         with pytest.raises(Exception):
             with AnyReader([directory], default_typestore=get_typestore(Stores.ROS2_JAZZY)):
                 pass
-        from gear_twin.bagtool import main as bag_main
+        from gear_twin.cli.bagtool import main as bag_main
         assert bag_main(['check', str(directory)]) == 1
         assert bag_main(['reindex', str(directory)]) == 0   # repaired: readers accept it
         assert bag_main(['check', str(directory)]) == 0
@@ -309,9 +309,9 @@ def test_node_recording_survives_kill_and_term(tmp_path, sig, split, warm_kernel
         assert counts[f'{NS}/torque'] == counts[f'{NS}/speed'] == len(sent)
         assert counts[f'{NS}/mesh_force'] == counts[f'{NS}/window'] > 100
         # replaying the node's own bag reproduces the windows the node published
-        from gear_twin import replay
-        from gear_twin.params import load_gearset
-        from gear_twin.resources import default_gearset_path
+        from gear_twin.bag import replay
+        from gear_twin.model.params import load_gearset
+        from gear_twin.model.resources import default_gearset_path
         summary = replay.replay_bag(directory, load_gearset(default_gearset_path()),
                                     out_dir=tmp_path / 'replayed', output_rate=OUTPUT_RATE)
         assert set(summary.topics.skipped) == {f'{NS}/mesh_force', f'{NS}/window',
@@ -327,7 +327,7 @@ def test_node_recording_survives_kill_and_term(tmp_path, sig, split, warm_kernel
 
 
 def test_unwritable_bag_is_an_error_in_diagnostics_and_the_twin_runs(tmp_path):
-    from gear_twin.node import TwinNode
+    from gear_twin.ros.node import TwinNode
     blocker = tmp_path / 'file'
     blocker.write_text('x')
     ctx = Context()
@@ -371,7 +371,7 @@ def test_unwritable_bag_is_an_error_in_diagnostics_and_the_twin_runs(tmp_path):
 def test_drain_records_and_computes_what_is_still_queued_at_shutdown(tmp_path):
     # What gear_twin_node does after SIGTERM: the context is already shut down, the messages
     # DDS delivered but nobody took are still taken, recorded and advanced (none lost).
-    from gear_twin.node import TwinNode
+    from gear_twin.ros.node import TwinNode
     ctx = Context()
     rclpy.init(context=ctx, domain_id=DOMAIN + 3)
     out = tmp_path / 'drained'

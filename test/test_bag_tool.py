@@ -17,8 +17,8 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from gear_twin import bag
 from gear_twin.bag.info import bag_info, expected_counts
-from gear_twin.bagtool import main as bag_main
-from gear_twin.messages import encode_diagnostic_array
+from gear_twin.bag.messages import encode_diagnostic_array
+from gear_twin.cli.bagtool import main as bag_main
 from geometry_msgs.msg import WrenchStamped
 from mcap.reader import make_reader
 import numpy as np
@@ -41,10 +41,10 @@ def _rerun(command, path):
 
 #: Writes message i (torque.z = i) at wall time start + i ms until killed; prints the start.
 CHILD = r"""
-import sys, time
 from gear_twin import bag
 from geometry_msgs.msg import WrenchStamped
 from rclpy.serialization import serialize_message
+import sys, time
 split = float(sys.argv[2]) or None
 rec = bag.BagRecorder(sys.argv[1], split_seconds=split, flush_period={flush})
 rec.add_topic('/torque', 'geometry_msgs/msg/WrenchStamped')
@@ -287,7 +287,7 @@ def test_node_resonance_topic_and_recording_errors(tmp_path):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from std_srvs.srv import SetBool
-    from gear_twin.node import TwinNode
+    from gear_twin.ros.node import TwinNode
     ctx = Context()
     rclpy.init(context=ctx, domain_id=90 + os.getpid() % 10)
     blocker = tmp_path / 'file'

@@ -4,11 +4,11 @@ from dataclasses import replace
 import json
 import math
 
-from gear_twin import basis as gb
-from gear_twin.geometry import pair_geometry
-from gear_twin.params import load_gearset
-from gear_twin.precompute import build_basis, main
-from gear_twin.resources import config_path
+from gear_twin.fe import basis as gb
+from gear_twin.fe.precompute import build_basis, main
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import config_path
 import numpy as np
 import pytest
 
@@ -132,7 +132,7 @@ def coarse(gearset, tmp_path_factory):
 def _iso_mesh_stiffness(gearset, geom):
     """ISO 6336-1 c' and c_gamma_alpha totals (N/m): the project's module, else the formula."""
     try:
-        from gear_twin.mesh_stiffness import iso_mesh_stiffness
+        from gear_twin.model.mesh_stiffness import iso_mesh_stiffness
         iso = iso_mesh_stiffness(gearset)
         return iso.single, iso.mesh
     except ImportError:

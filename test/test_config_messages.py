@@ -8,8 +8,8 @@ is derived (the undercut limit, the rim under the root circle), against its clos
 import copy
 import math
 
-from gear_twin.params import ConfigError, gearset_from_dict, load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.params import ConfigError, gearset_from_dict, load_gearset
+from gear_twin.model.resources import default_gearset_path
 import pytest
 import yaml
 

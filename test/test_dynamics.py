@@ -2,14 +2,14 @@
 
 import math
 
-from gear_twin.dynamics import (advance, build_model, characteristic_polynomial,
-                                characteristic_roots, characteristic_roots_numeric,
-                                DynamicsState, MeshModel, ModalSet, paper_matrices,
-                                static_deflection)
-from gear_twin.mesh_stiffness import constant_curve, iso_mesh_stiffness, STAIRCASE_TOLERANCE
-from gear_twin.params import ConfigError, Damping, load_gearset
-from gear_twin.reference import solve_reference
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.dynamics import (advance, build_model, characteristic_polynomial,
+                                      characteristic_roots, characteristic_roots_numeric,
+                                      DynamicsState, MeshModel, ModalSet, paper_matrices,
+                                      static_deflection)
+from gear_twin.model.mesh_stiffness import constant_curve, iso_mesh_stiffness, STAIRCASE_TOLERANCE
+from gear_twin.model.params import ConfigError, Damping, load_gearset
+from gear_twin.model.reference import solve_reference
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -509,12 +509,12 @@ def test_simplified_linear_participation_within_tolerance():
 
 
 _BASELINE_SCRIPT = """
+from gear_twin.model import dynamics
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.twin import Twin
 import importlib.util, sys
 import numpy as np
-from gear_twin import dynamics
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.twin import Twin
 spec = importlib.util.spec_from_file_location('bench_node', sys.argv[1])
 mod = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(mod)

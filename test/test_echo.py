@@ -1,7 +1,7 @@
 """gear_twin_echo's formatting: the printed text is YAML that reads back as the message."""
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from gear_twin.echo import flatten, get_field, to_lines
+from gear_twin.ros.echo import flatten, get_field, to_lines
 from geometry_msgs.msg import WrenchStamped
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 import yaml

@@ -3,8 +3,8 @@
 from collections import Counter
 import math
 
-from gear_twin.fatigue import rainflow_cycles, RainflowCounter, SNCurve, ToothDamage
-from gear_twin.params import Material
+from gear_twin.model.fatigue import rainflow_cycles, RainflowCounter, SNCurve, ToothDamage
+from gear_twin.model.params import Material
 import numpy as np
 import pytest
 

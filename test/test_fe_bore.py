@@ -11,8 +11,8 @@ import dataclasses
 import math
 
 from gear_twin.fe.mesh import BORE_SEGMENTS, mesh_gear_pair, min_jacobian_ratio
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 

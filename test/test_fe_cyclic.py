@@ -10,14 +10,14 @@ issue's tolerances: frequencies 0.01 %, MAC 0.999, participation and stresses 0.
 
 import json
 
-from gear_twin import basis as gb
-from gear_twin.cyclic_precompute import build_cyclic_basis
 from gear_twin.fe import assembly, cyclic
+from gear_twin.fe import basis as gb
+from gear_twin.fe.cyclic_precompute import build_cyclic_basis
+from gear_twin.fe.precompute import build_basis, main
 from gear_twin.fe.sector import pair_ring_mesh, rotate_points
-from gear_twin.geometry import pair_geometry
-from gear_twin.params import load_gearset
-from gear_twin.precompute import build_basis, main
-from gear_twin.resources import config_path
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import config_path
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree

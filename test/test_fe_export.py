@@ -5,7 +5,7 @@ import shutil
 
 from gear_twin.fe import export
 from gear_twin.fe.mesh import mesh_box, mesh_single_gear
-from gear_twin.params import Gear, GearSet, Material
+from gear_twin.model.params import Gear, GearSet, Material
 import numpy as np
 import pytest
 

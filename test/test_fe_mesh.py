@@ -3,13 +3,13 @@
 import json
 import math
 
-from gear_twin.fe import profile as prof
 from gear_twin.fe.mesh import (GearMesh, mesh_annulus, mesh_box, mesh_gear_pair,
                                mesh_single_gear, MeshSize, min_jacobian_ratio, TET10_EDGES,
                                tooth_angles, tooth_contact_positions)
-from gear_twin.geometry import involute, pair_geometry
-from gear_twin.params import Gear, GearSet, load_gearset, Web
-from gear_twin.resources import default_gearset_path
+from gear_twin.model import profile as prof
+from gear_twin.model.geometry import involute, pair_geometry
+from gear_twin.model.params import Gear, GearSet, load_gearset, Web
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 

@@ -3,9 +3,9 @@
 import dataclasses
 import math
 
-from gear_twin.fe import profile as prof
-from gear_twin.geometry import gear_geometry, involute
-from gear_twin.params import ConfigError, Gear
+from gear_twin.model import profile as prof
+from gear_twin.model.geometry import gear_geometry, involute
+from gear_twin.model.params import ConfigError, Gear
 import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar

@@ -1,7 +1,7 @@
 """
-Tests of gear_twin.fleet on a LocalCluster(n_workers=2, processes=True) against single replays.
+Tests of gear_twin.bag.fleet on a LocalCluster(n_workers=2, processes=True) against single replays.
 
-The second method for every number of a row is gear_twin.replay.replay_bag run here, in this
+The second method for every number of a row is gear_twin.bag.replay.replay_bag run here, in this
 process, on the same bag (the fleet's values must be bit-identical); the resonance band times
 and gaps against closed forms on a bag with a linear speed ramp and a known hole; the bag hash
 against the ``sha256sum`` tool; the per-gearbox sums against the single replays summed in time
@@ -20,13 +20,13 @@ import subprocess
 import threading
 import time
 
-from gear_twin import fleet
 from gear_twin.bag import bag_files
+from gear_twin.bag import fleet
+from gear_twin.bag.replay import replay_bag
 from gear_twin.cli.fleet import main as fleet_main
-from gear_twin.inputs import REJECT_REASONS
-from gear_twin.params import load_gearset
-from gear_twin.replay import replay_bag
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.inputs import REJECT_REASONS
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -168,7 +168,7 @@ def test_band_times_and_gaps_against_closed_forms(tmp_path, gearset):
     assert row['gap_seconds'] == row['gap_max_seconds'] == pytest.approx(0.8, abs=1e-12)
     assert row['t_start'] == stamps[0] and row['t_end'] == stamps[-1]
     # resonance bands: the ramp is linear in time on the twin's grid (same origin as stamps)
-    from gear_twin.node import make_core
+    from gear_twin.ros.node import make_core
     res = make_core(gearset).resonance
     f_mesh = res.modes[0].frequency
     rate = gearset.model.internal_rate

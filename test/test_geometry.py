@@ -2,9 +2,9 @@
 
 import math
 
-from gear_twin.geometry import inverse_involute, involute, pair_geometry
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.geometry import inverse_involute, involute, pair_geometry
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 

@@ -5,7 +5,7 @@ Holes in the stamps counted and flagged, long gaps restart the twin in equilibri
 first window of a constant load is exact (K = 1).
 
 The expectations are computed here from the dropped indices and from closed forms (the static
-mesh force T / r_b1, the eq. 20 roots), not from gear_twin.inputs' own bookkeeping.
+mesh force T / r_b1, the eq. 20 roots), not from gear_twin.twin.inputs' own bookkeeping.
 """
 
 import dataclasses
@@ -13,13 +13,13 @@ import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from gear_twin.dynamics import build_model, characteristic_roots
-from gear_twin.inputs import InputConfig, InputSync, limits_from_gearset
-from gear_twin.node import FLAGS, QUANTITIES, STATS, TwinNode
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.settling import decay_rate, settling_steps, settling_time, SETTLING_TOLERANCE
-from gear_twin.twin import Twin
+from gear_twin.model.dynamics import build_model, characteristic_roots
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.model.settling import decay_rate, settling_steps, settling_time, SETTLING_TOLERANCE
+from gear_twin.ros.node import FLAGS, QUANTITIES, STATS, TwinNode
+from gear_twin.twin.inputs import InputConfig, InputSync, limits_from_gearset
+from gear_twin.twin.twin import Twin
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest
@@ -422,7 +422,8 @@ def test_node_first_window_is_exact_with_constant_stiffness(ros, constant_gearse
 
 def test_replay_first_window_is_exact_and_summary_leaves_out_settling(
         tmp_path, constant_gearset, gearset):
-    from gear_twin import demo, replay
+    from gear_twin.cli import demo
+    from gear_twin.bag import replay
     path, gs = constant_gearset
     t = np.arange(0, 0.2, 1e-3)
     demo._write_input_bag(tmp_path / 'in', t, np.full(t.size, gs.rating.torque),
@@ -451,7 +452,8 @@ def test_replay_first_window_is_exact_and_summary_leaves_out_settling(
 
 
 def test_replay_counts_holes_and_flags_their_windows(tmp_path, gearset):
-    from gear_twin import demo, replay
+    from gear_twin.cli import demo
+    from gear_twin.bag import replay
     from gear_twin.bag import read_messages
     n = 300
     keep = np.ones(n, bool)

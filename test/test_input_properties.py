@@ -7,10 +7,10 @@ value into a block, and every sample is accounted for: accepted or rejected by a
 
 import math
 
-from gear_twin.inputs import InputConfig, InputSync, limits_from_gearset, REJECT_REASONS
-from gear_twin.node import TwinNode
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.ros.node import TwinNode
+from gear_twin.twin.inputs import InputConfig, InputSync, limits_from_gearset, REJECT_REASONS
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np

@@ -1,11 +1,11 @@
-"""Tests of gear_twin.inputs: validation by reason, stale detection, resampling onto the grid."""
+"""Tests of gear_twin.twin.inputs: validation by reason, stale detection, resampling."""
 
 import math
 
-from gear_twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJECT_REASONS,
-                              StreamLimits)
-from gear_twin.params import ConfigError, load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.params import ConfigError, load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.inputs import (InputConfig, InputSync, limits_from_gearset, REJECT_REASONS,
+                                   StreamLimits)
 import numpy as np
 import pytest
 

@@ -3,13 +3,13 @@
 import dataclasses
 import math
 
-from gear_twin.geometry import pair_geometry
-from gear_twin.iso6336 import (dynamic_factor_b, elasticity_factor, form_factors,
-                               hertz_line_contact, life_factor_contact, life_factor_root,
-                               rate_gearset, root_stress_per_newton, single_contact_diameters,
-                               single_pair_factors, zone_factor)
-from gear_twin.params import load_gearset, Material
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.iso6336 import (dynamic_factor_b, elasticity_factor, form_factors,
+                                     hertz_line_contact, life_factor_contact, life_factor_root,
+                                     rate_gearset, root_stress_per_newton,
+                                     single_contact_diameters, single_pair_factors, zone_factor)
+from gear_twin.model.params import load_gearset, Material
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 
@@ -199,7 +199,7 @@ def test_rate_gearset_rejects_bad_operating_point(gearset):
 
 
 def test_rate_cli_prints_table_and_json(tmp_path, capsys, rating):
-    from gear_twin.rate import main
+    from gear_twin.twin.rate import main
     out_json = tmp_path / 'rate.json'
     n_e1 = rating.dynamic.resonance_speed * 30.0 / math.pi
     # The sweep below checks the twin's mesh resonance against ISO's n_E1, which both take from
@@ -225,7 +225,7 @@ def test_rate_cli_prints_table_and_json(tmp_path, capsys, rating):
     # The loaded tooth contact (design tip relief) is printed too: the same K as gear_twin_ltca's
     # pair dynamics at the same point (no basis: analytic pair table, no body modes), and far
     # below the square wave's (whose stiffness jumps 1.75x at each change of contact).
-    from gear_twin.ltca_tool import dynamic_factor_vs_speed
+    from gear_twin.model.ltca import dynamic_factor_vs_speed
     k_ltca = dynamic_factor_vs_speed(load_gearset(config), [rating.speed], settle=0.05,
                                      seconds=0.02)[0]
     assert data['twin']['ltca']['k_max'] == pytest.approx(k_ltca, rel=1e-9)

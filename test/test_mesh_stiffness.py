@@ -2,13 +2,13 @@
 
 import math
 
-from gear_twin.geometry import pair_geometry
-from gear_twin.mesh_stiffness import (blank_factor, constant_curve, iso_mesh_stiffness,
-                                      mesh_stiffness_curve, q_prime, rack_factor,
-                                      square_wave_curve, StiffnessCurve, tabulated_curve,
-                                      transmission_error)
-from gear_twin.params import Gear, load_gearset, Web
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.mesh_stiffness import (blank_factor, constant_curve, iso_mesh_stiffness,
+                                            mesh_stiffness_curve, q_prime, rack_factor,
+                                            square_wave_curve, StiffnessCurve, tabulated_curve,
+                                            transmission_error)
+from gear_twin.model.params import Gear, load_gearset, Web
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 

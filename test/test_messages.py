@@ -2,7 +2,7 @@
 
 import struct
 
-from gear_twin.messages import decode_joint_state, decode_stamped_z, WrenchEncoder
+from gear_twin.bag.messages import decode_joint_state, decode_stamped_z, WrenchEncoder
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest

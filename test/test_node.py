@@ -2,7 +2,7 @@
 Launch-free tests of TwinNode: in-process nodes, a fresh Context and executor per test.
 
 A test publisher drives torque and speed; outputs are compared with the twin core run offline on
-the same inputs (resampled here by an explicit formula, independent of gear_twin.inputs).
+the same inputs (resampled here by an explicit formula, independent of gear_twin.twin.inputs).
 """
 
 import math
@@ -13,11 +13,11 @@ import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from gear_twin.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
-from gear_twin.node import (FLAGS, make_core, PARAMETERS, QUANTITIES, StartupError, STATS,
-                            TwinExecutor, TwinNode, window_values)
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.bag.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.ros.node import (FLAGS, make_core, PARAMETERS, QUANTITIES, StartupError, STATS,
+                                TwinExecutor, TwinNode, window_values)
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest
@@ -560,7 +560,7 @@ def test_startup_errors_name_the_parameter_or_file(ros, tmp_path):
     # The console script exits with status 2 and one line naming the file and the fix.
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
     proc = subprocess.run(
-        [sys.executable, '-m', 'gear_twin.node', '--ros-args', '-p',
+        [sys.executable, '-m', 'gear_twin.ros.node', '--ros-args', '-p',
          f'basis_file:={missing}'], capture_output=True, text=True, timeout=60, env=env,
         cwd=ROOT)
     assert proc.returncode == 2
@@ -613,14 +613,14 @@ def test_rerun_recording_matches_the_published_force(ros, tmp_path, gearset):
                    ' cause is not found yet): the assertions run in full whenever it passes')
 def test_resonance_topic_reports_the_mesh_mode_and_clears(ros, gearset):
     from diagnostic_msgs.msg import DiagnosticStatus
-    from gear_twin.resonance import mesh_mode_frequency
+    from gear_twin.model.resonance import mesh_mode_frequency
     from rclpy.qos import DurabilityPolicy
     # Independent reference: the mesh mode f_m = sqrt(c / m_e) / 2 pi with c the mean mesh
     # stiffness of the configured model (the paper set's default ltca: the mean LTCA tangent
     # stiffness at the rated load, straight from tooth_contact; ISO's c_gamma is the square
     # wave's); harmonic 1 of the mesh frequency z1 n / 2 pi meets it at n = 2 pi f_m / z1 (rad/s).
     # Run 2 % below it.
-    from gear_twin import tooth_contact
+    from gear_twin.model import tooth_contact
     assert gearset.model.stiffness_model == 'ltca'
     f_m = mesh_mode_frequency(gearset, tooth_contact.equivalent_curve(gearset).mean)
     w_res = 2.0 * math.pi * f_m / gearset.pinion.teeth
@@ -664,7 +664,7 @@ def test_resonance_topic_reports_the_mesh_mode_and_clears(ros, gearset):
 
 
 def test_basis_of_another_gear_set_is_refused_at_startup(ros, tmp_path):
-    from gear_twin.basis import save_basis
+    from gear_twin.fe.basis import save_basis
     from test_basis import _synthetic
     other_yaml = tmp_path / 'other.yaml'
     text = Path(default_gearset_path()).read_text().replace('n_modes: 20', 'n_modes: 3')
@@ -687,7 +687,7 @@ def test_console_script_runs_several_twins_in_one_process(ros, gearset):
     import signal
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'gear_twin.node', '--namespaces', '/m_a,/m_b', '--threads', '2',
+        [sys.executable, '-m', 'gear_twin.ros.node', '--namespaces', '/m_a,/m_b', '--threads', '2',
          '--ros-args', '-p', 'input_qos:=reliable', '-p', 'max_future:=0.0', '--log-level',
          'warn'], env=env, cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
@@ -722,7 +722,7 @@ def test_console_script_runs_several_twins_in_one_process(ros, gearset):
 
 
 def test_console_script_help_and_bad_options():
-    run = [sys.executable, '-m', 'gear_twin.node']
+    run = [sys.executable, '-m', 'gear_twin.ros.node']
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
     h = subprocess.run(run + ['--help'], capture_output=True, text=True, timeout=60, env=env,
                        cwd=ROOT)

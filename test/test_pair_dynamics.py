@@ -7,14 +7,14 @@ static start; back flank.
 
 import math
 
-from gear_twin.dynamics import (advance, build_model, DynamicsState, ModalSet,
-                                pair_participation_at, with_pairs)
-from gear_twin.geometry import pair_geometry
-from gear_twin.mesh_stiffness import iso_mesh_stiffness
-from gear_twin.pairs import PairTable, square_wave_pairs
-from gear_twin.params import ConfigError, load_gearset
-from gear_twin.reference import solve_pair_reference
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.dynamics import (advance, build_model, DynamicsState, ModalSet,
+                                      pair_participation_at, with_pairs)
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.mesh_stiffness import iso_mesh_stiffness
+from gear_twin.model.pairs import PairTable, square_wave_pairs
+from gear_twin.model.params import ConfigError, load_gearset
+from gear_twin.model.reference import solve_pair_reference
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 
@@ -245,7 +245,7 @@ def test_ltca_quasi_static_load_sharing_and_k_with_the_design_relief(gearset):
     # LTCA load sharing (tooth_contact.table_static, an independent solve of the same table)
     # within 1e-6 of the load wherever the ringing after a cell step has decayed (25 ms after
     # a cell boundary), and the dynamic factor stays within 1.05 of the static force.
-    from gear_twin.tooth_contact import table_static
+    from gear_twin.model.tooth_contact import table_static
 
     gs = gearset.with_model(stiffness_model='ltca')
     model = build_model(gs)

@@ -5,13 +5,13 @@ import importlib.util
 import math
 from pathlib import Path
 
-from gear_twin.dynamics import advance, DynamicsState
-from gear_twin.fatigue import rainflow_cycles, SNCurve
-from gear_twin.iso6336 import root_stress_per_newton
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.twin import Twin
-from gear_twin.windows import window_values
+from gear_twin.model.dynamics import advance, DynamicsState
+from gear_twin.model.fatigue import rainflow_cycles, SNCurve
+from gear_twin.model.iso6336 import root_stress_per_newton
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.twin import Twin
+from gear_twin.twin.windows import window_values
 import numpy as np
 import pytest
 

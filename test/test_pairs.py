@@ -1,10 +1,10 @@
 """PairTable contract: validation, evaluation, square wave as the special case r in {0, inf}."""
 
-from gear_twin.geometry import pair_geometry
-from gear_twin.mesh_stiffness import iso_mesh_stiffness, square_wave_curve, tabulated_curve
-from gear_twin.pairs import from_curve, PairTable, PairTableError, square_wave_pairs
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.mesh_stiffness import iso_mesh_stiffness, square_wave_curve, tabulated_curve
+from gear_twin.model.pairs import from_curve, PairTable, PairTableError, square_wave_pairs
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 

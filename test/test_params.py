@@ -2,9 +2,9 @@
 
 import math
 
-from gear_twin.params import (config_hash, ConfigError, Gear, gearset_from_dict, gearset_to_dict,
-                              load_gearset)
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.params import (config_hash, ConfigError, Gear, gearset_from_dict,
+                                    gearset_to_dict, load_gearset)
+from gear_twin.model.resources import default_gearset_path
 import pytest
 import yaml
 
@@ -71,7 +71,7 @@ def test_undercut_rejected_with_the_shift_that_cures_it():
     # a = a0 cos 20 / cos a_w.
     data['pinion']['profile_shift'] = 0.3
     gs = gearset_from_dict(data)
-    from gear_twin.geometry import pair_geometry
+    from gear_twin.model.geometry import pair_geometry
     g = pair_geometry(gs)
     assert math.degrees(g.working_pressure_angle) == pytest.approx(21.152614, abs=1e-6)
     assert g.centre_distance == pytest.approx(

@@ -1,12 +1,12 @@
-"""PNG run summary (gear_twin.plot): image size, content, envelope decimation."""
+"""PNG run summary (gear_twin.viz.plot): image size, content, envelope decimation."""
 
 import math
 from types import SimpleNamespace
 
-from gear_twin.iso6336 import rate_gearset
-from gear_twin.params import load_gearset
-from gear_twin.plot import collect, envelope, summary_png
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.iso6336 import rate_gearset
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.viz.plot import collect, envelope, summary_png
 from matplotlib.image import imread
 import numpy as np
 import pytest

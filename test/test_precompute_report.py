@@ -11,10 +11,10 @@ times the density.
 import json
 import math
 
-from gear_twin.fe import profile as prof
-from gear_twin.params import load_gearset
-from gear_twin.precompute import is_paper_gearset, main, mode_table
-from gear_twin.resources import default_gearset_path
+from gear_twin.fe.precompute import is_paper_gearset, main, mode_table
+from gear_twin.model import profile as prof
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 
 
@@ -53,7 +53,7 @@ def test_other_gear_set_has_no_paper_column_and_mass_is_reported(tmp_path, capsy
     printed = capsys.readouterr().out
     assert 'paper' not in printed and '1631.48' not in printed
     line = next(x for x in printed.splitlines() if x.startswith('model: mass pinion'))
-    from gear_twin.basis import load_basis
+    from gear_twin.fe.basis import load_basis
     stats = json.loads(load_basis(out, gearset).mesh_stats)
     rho = gearset.material.density
     for name, gear in (('pinion', gearset.pinion), ('wheel', gearset.wheel)):

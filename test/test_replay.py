@@ -1,8 +1,8 @@
 """
-Tests of gear_twin.replay against independent references.
+Tests of gear_twin.bag.replay against independent references.
 
 A bag written by ``rosbags`` (independent rosbag2 writer, MCAP and sqlite3) is replayed; its
-outputs must equal feeding the same samples through gear_twin.inputs.InputSync (the node's
+outputs must equal feeding the same samples through gear_twin.twin.inputs.InputSync (the node's
 streaming validator/resampler, sample by sample) into one Twin.advance call. The vectorised
 validation is checked against InputSync's per-sample rules on adversarial streams.
 """
@@ -11,11 +11,12 @@ import threading
 import time
 
 from builtin_interfaces.msg import Time
-from gear_twin import bag, replay
-from gear_twin.inputs import InputConfig, InputSync, limits_from_gearset, REJECT_REASONS
-from gear_twin.node import QUANTITIES, STATS, window_values
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin import bag
+from gear_twin.bag import replay
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.ros.node import QUANTITIES, STATS, window_values
+from gear_twin.twin.inputs import InputConfig, InputSync, limits_from_gearset, REJECT_REASONS
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest
@@ -86,7 +87,7 @@ def write_rosbags_bag(path, samples, storage=StoragePlugin.MCAP):
 
 def reference_windows(gearset, samples, output_rate):
     """Push samples one by one into InputSync (the node's path), one Twin.advance, windows."""
-    from gear_twin.twin import Twin
+    from gear_twin.twin.twin import Twin
     rate = gearset.model.internal_rate
     sync = InputSync(InputConfig(rate=rate, stale_timeout=3600.0, max_future=0.0,
                                  max_samples=10 ** 6), *limits_from_gearset(gearset))
@@ -267,7 +268,7 @@ def test_paced_publishing_keeps_timing_and_restamps(tmp_path):
 
 
 def test_output_messages_equal_the_nodes_encoders():
-    from gear_twin.messages import ArrayEncoder, WrenchEncoder
+    from gear_twin.bag.messages import ArrayEncoder, WrenchEncoder
     enc = replay._Outputs('gear_mesh')
     stamps = np.array([T0, T0 + 123_456_789])
     fx = np.array([1234.5, -7.25])

@@ -10,11 +10,12 @@ resonance table against the twin's own warnings and the closed form of the mesh 
 
 import math
 
-from gear_twin import bag, replay
-from gear_twin.params import load_gearset
-from gear_twin.resonance import mesh_mode_frequency
-from gear_twin.resources import default_gearset_path
-from gear_twin.windows import LIFE_CLAMP
+from gear_twin import bag
+from gear_twin.bag import replay
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resonance import mesh_mode_frequency
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.windows import LIFE_CLAMP
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader

@@ -2,11 +2,11 @@
 
 import math
 
-from gear_twin.dynamics import build_model
-from gear_twin.params import load_gearset
-from gear_twin.resonance import (campbell, mesh_mode_frequency, Mode, modes_of,
-                                 ResonanceChecker)
-from gear_twin.resources import default_gearset_path
+from gear_twin.model.dynamics import build_model
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resonance import (campbell, mesh_mode_frequency, Mode, modes_of,
+                                       ResonanceChecker)
+from gear_twin.model.resources import default_gearset_path
 import numpy as np
 import pytest
 
@@ -27,7 +27,7 @@ def test_mesh_mode_matches_dynamics_model(gearset):
     # The default (ltca): the mesh mode follows the model's own mean stiffness, the mean LTCA
     # tangent stiffness at the rated load (here sampled on a finer phase grid than the model's
     # curve: within 1 %), not ISO's.
-    from gear_twin import tooth_contact as tc
+    from gear_twin.model import tooth_contact as tc
     assert gearset.model.stiffness_model == 'ltca'
     model = build_model(gearset)
     modes = modes_of(gearset, model=model)

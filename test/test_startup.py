@@ -13,10 +13,11 @@ import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from gear_twin import demo, kernels
-from gear_twin.node import TwinNode
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
+from gear_twin.cli import demo
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.ros.node import TwinNode
+from gear_twin.twin import kernels
 import pytest
 import rclpy
 from rclpy.context import Context
@@ -82,7 +83,7 @@ def test_node_reports_starting_then_ready_with_the_compile_time():
 
 
 def _cache_state(env):
-    script = ('from gear_twin import kernels; import json;'
+    script = ('from gear_twin.twin import kernels; import json;'
               ' print(json.dumps(kernels.cache_state()))')
     return json.loads(subprocess.run([sys.executable, '-c', script], env=env, check=True,
                                      capture_output=True, text=True).stdout)
@@ -96,7 +97,7 @@ def test_demo_live_stage_against_an_empty_numba_cache(tmp_path, monkeypatch):
     cached, total = _cache_state(env)
     assert cached == 0 and total == len(kernels.ENTRY_POINTS)      # cold: nothing cached
     gs = load_gearset(default_gearset_path())
-    from gear_twin.drive import drive_cycle
+    from gear_twin.ros.drive import drive_cycle
     t, torque, speed = drive_cycle(gs, 4.0, 1000.0)
     demo._write_input_bag(tmp_path / 'in_bag', t, torque, speed)
     live_bag, counts = demo.live_stage(tmp_path / 'in_bag', '', str(default_gearset_path()),

@@ -9,11 +9,11 @@ as the contact point moves along the path of contact.
 
 import math
 
-from gear_twin.basis import ModalBasis
-from gear_twin.geometry import pair_geometry
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.stress import basis_tables, estimate, iso_tables, von_mises_field
+from gear_twin.fe.basis import ModalBasis
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.model.stress import basis_tables, estimate, iso_tables, von_mises_field
 import numpy as np
 import pytest
 import scipy.linalg
@@ -178,7 +178,7 @@ def test_hertz_at_contact_point_closed_form(gearset):
 
 
 def test_iso_fallback_load_sharing_and_nominal_stress(gearset):
-    from gear_twin.iso6336 import rate_gearset, root_stress_per_newton
+    from gear_twin.model.iso6336 import rate_gearset, root_stress_per_newton
     geom = pair_geometry(gearset)
     tb = iso_tables(gearset)
     rating = rate_gearset(gearset)

@@ -4,12 +4,12 @@ from dataclasses import replace
 import math
 from pathlib import Path
 
-from gear_twin import tooth_contact as tc
-from gear_twin.fe import profile as prof
 from gear_twin.fe.static import mesh_stiffness_curve
-from gear_twin.geometry import pair_geometry
-from gear_twin.iso6336 import iso1328_deviations
-from gear_twin.params import ConfigError, gearset_from_dict, gearset_to_dict, load_gearset
+from gear_twin.model import profile as prof
+from gear_twin.model import tooth_contact as tc
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.iso6336 import iso1328_deviations
+from gear_twin.model.params import ConfigError, gearset_from_dict, gearset_to_dict, load_gearset
 import numpy as np
 import pytest
 
@@ -38,7 +38,7 @@ def plain(paper):
 
 @pytest.fixture(scope='module')
 def basis(paper):
-    from gear_twin.precompute import build_basis
+    from gear_twin.fe.precompute import build_basis
     b, _ = build_basis(paper, 'coarse', 2, n_modes=2, config_path=str(CONFIG))
     return b
 
@@ -322,7 +322,8 @@ def test_pair_table_static_equals_ltca_without_coupling(paper):
 
 def test_pair_table_with_fe_body_coupling_matches_coupled_ltca(paper, basis):
     if not tc._table_has_series():
-        pytest.skip('gear_twin.pairs.PairTable has no series_compliance yet (dynamics branch)')
+        pytest.skip('gear_twin.model.pairs.PairTable has no series_compliance yet'
+                    ' (dynamics branch)')
     geom = pair_geometry(paper)
     tab = tc.pair_table(paper, geom, basis=basis, n_cells=200)
     w = tc.rated_normal_force(paper, geom)
@@ -386,7 +387,7 @@ def test_yaml_profile_modification_and_quality_validation(paper):
 
 
 def test_micro_geometry_does_not_change_the_fe_hash(paper):
-    from gear_twin.basis import fe_hash
+    from gear_twin.fe.basis import fe_hash
     other = _modified(paper, tip_relief=9e-6, shape='parabolic')
     assert fe_hash(other, 'coarse', 2) == fe_hash(paper, 'coarse', 2)
     assert other.model.stiffness_model in ('square_wave', 'ltca')
@@ -395,7 +396,7 @@ def test_micro_geometry_does_not_change_the_fe_hash(paper):
 # -- the engineer's tool ----------------------------------------------------------------------
 
 def test_ltca_tool_prints_json_and_png(tmp_path, capsys, paper):
-    from gear_twin import ltca_tool
+    from gear_twin.model import ltca as ltca_tool
     js, png = tmp_path / 'a.json', tmp_path / 'a.png'
     rc = ltca_tool.main(['--config', str(CONFIG), '--relief-um', '0,2.5,5', '--speeds-rpm',
                          '100', '--json', str(js), '--png', str(png)])

@@ -3,14 +3,14 @@
 import dataclasses
 import math
 
-from gear_twin.dynamics import advance as dyn_advance, DynamicsState
-from gear_twin.fatigue import SNCurve
-from gear_twin.geometry import pair_geometry
-from gear_twin.iso6336 import rate_gearset
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.stress import estimate
-from gear_twin.twin import Twin, TwinBlock
+from gear_twin.model.dynamics import advance as dyn_advance, DynamicsState
+from gear_twin.model.fatigue import SNCurve
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.iso6336 import rate_gearset
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.model.stress import estimate
+from gear_twin.twin.twin import Twin, TwinBlock
 import numpy as np
 import pytest
 from test_stress import beam_basis

@@ -4,10 +4,10 @@ import importlib.util
 import math
 from pathlib import Path
 
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.twin import Twin, WindowResult
-from gear_twin.windows import LIFE_CLAMP, QUANTITIES, STATS, window_values
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.twin import Twin, WindowResult
+from gear_twin.twin.windows import LIFE_CLAMP, QUANTITIES, STATS, window_values
 import numpy as np
 import pytest
 

@@ -1,5 +1,5 @@
 """
-Rerun recordings written by gear_twin.viewer, read back with rerun's own RrdReader.
+Rerun recordings written by gear_twin.viz.viewer, read back with rerun's own RrdReader.
 
 The inputs are small synthetic blocks and a synthetic modal basis with the contract's fields:
 two cyclically symmetric rings (one per gear) whose vertices map onto each other under a
@@ -14,11 +14,11 @@ import socket
 import time
 from types import SimpleNamespace
 
-from gear_twin.geometry import pair_geometry
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.viewer import (BLOCK_SERIES, colormap, grpc_url, mode_entity, RerunLogger, SERIES,
-                              SERIES_BY_ENTITY)
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.viz.viewer import (BLOCK_SERIES, colormap, grpc_url, mode_entity, RerunLogger,
+                                  SERIES, SERIES_BY_ENTITY)
 import numpy as np
 import pytest
 import rerun as rr
@@ -163,7 +163,7 @@ def test_series_round_trip(tmp_path, gearset):
     np.testing.assert_allclose(life, [np.log10(1e15 / 3600.0)] * 2, rtol=1e-15)
     texts = [c['TextLog:text'].to_pylist() for _, c in rec['warnings']['temporal']]
     assert texts == [[['mesh harmonic 3 near mode 1 (1631 Hz)']]]   # repeat < 1 s suppressed
-    from gear_twin.params import config_hash
+    from gear_twin.model.params import config_hash
     assert rec['__properties/gear_twin']['static']['config_hash'] == [[config_hash(gearset)]]
     views = blueprint_views(path)
     for series in SERIES:                                 # every series has a plot
@@ -517,7 +517,7 @@ def fe_basis(tmp_path_factory):
     A smaller pair than the paper's (19/33 teeth, b = 10 mm, same module and material) keeps the
     mesh small; what is tested is the frame shared by the FE mesh and the viewer.
     """
-    from gear_twin.precompute import main as precompute
+    from gear_twin.fe.precompute import main as precompute
     tmp = tmp_path_factory.mktemp('fe')
     text = default_gearset_path().read_text()
     for old, new in (('n_modes: 20', 'n_modes: 4'), ('  teeth: 38', '  teeth: 19'),
@@ -533,8 +533,8 @@ def fe_basis(tmp_path_factory):
 
 
 def test_view_cli_on_a_real_basis(tmp_path, fe_basis, capsys):
-    from gear_twin.basis import load_basis
-    from gear_twin.view import main
+    from gear_twin.fe.basis import load_basis
+    from gear_twin.viz.view import main
     config, npz = fe_basis
     out = tmp_path / 'modes.rrd'
     assert main([str(npz), '--out', str(out), '--config', str(config), '--frames', '6']) == 0
@@ -569,7 +569,7 @@ def test_real_basis_hot_spot_lands_on_the_contact_point(tmp_path, fe_basis):
                    's expanded von Mises unit field peaks ~8 mm from A (the full-ring basis of'
                    ' the same gear set passes); cyclic is opt-in until it is fixed')
 def test_cyclic_basis_hot_spot_lands_on_the_contact_point(tmp_path, fe_basis):
-    from gear_twin.precompute import main as precompute
+    from gear_twin.fe.precompute import main as precompute
     config, _ = fe_basis
     npz = tmp_path / 'cyclic.npz'
     assert precompute(['--config', str(config), '--out', str(npz), '--preset', 'coarse',
@@ -578,7 +578,7 @@ def test_cyclic_basis_hot_spot_lands_on_the_contact_point(tmp_path, fe_basis):
 
 
 def _hot_spot_on_the_contact_point(tmp_path, config, npz):
-    from gear_twin.basis import load_basis
+    from gear_twin.fe.basis import load_basis
     gearset = load_gearset(config)
     basis = load_basis(npz, gearset)
     g = pair_geometry(gearset)
@@ -626,7 +626,7 @@ def _hot_spot_on_the_contact_point(tmp_path, config, npz):
 def test_real_twin_blocks(tmp_path, gearset):
     """The real TwinBlock class: every field the viewer logs exists and reads back unchanged."""
     from dataclasses import fields
-    from gear_twin.twin import TwinBlock
+    from gear_twin.twin.twin import TwinBlock
     names = {f.name for f in fields(TwinBlock)}
     assert {s.field for s in SERIES + BLOCK_SERIES} <= names
     blocks = []
@@ -796,7 +796,7 @@ def sweep_block(gearset, t0, n, rate, omega, factor):
 
 
 def test_warnings_at_their_time_and_at_each_crossing_peak(tmp_path, gearset):
-    from gear_twin.resonance import Mode, ResonanceChecker
+    from gear_twin.model.resonance import Mode, ResonanceChecker
     z1 = gearset.pinion.teeth
     rate = 10e3
     f_a, f_b = 1000.0, 1600.0                                # two modes the sweep crosses
@@ -879,7 +879,7 @@ def test_recording_is_compacted(tmp_path, gearset):
         np.testing.assert_array_equal(scalar_series(rec_tight, series.entity)[1],
                                       scalar_series(rec_loose, series.entity)[1])
     assert blueprint_views(paths[True]).keys() == blueprint_views(paths[False]).keys()
-    from gear_twin.viewer import compact_rrd
+    from gear_twin.viz.viewer import compact_rrd
     bad = tmp_path / 'not_a_recording.rrd'
     bad.write_bytes(b'not an rrd file')
     reason = compact_rrd(bad)

@@ -1,5 +1,5 @@
 """
-gear_twin_fleet: replay many bags on a Dask cluster into one Parquet table (gear_twin.fleet).
+gear_twin_fleet: replay many bags on a Dask cluster into one Parquet table (gear_twin.bag.fleet).
 
 On one machine it starts a LocalCluster (``--workers N`` processes, one thread each); with
 ``--scheduler tcp://host:8786`` it uses a running cluster (``dask scheduler`` and ``dask worker
@@ -10,8 +10,8 @@ import argparse
 import os
 import sys
 
-from gear_twin.fleet import example_fleet, FleetError, run_fleet
-from gear_twin.replay import add_replay_options, load_model, replay_options, ReplayError
+from gear_twin.bag.fleet import example_fleet, FleetError, run_fleet
+from gear_twin.bag.replay import add_replay_options, load_model, replay_options, ReplayError
 
 
 def _parser():
@@ -61,7 +61,7 @@ def main(args=None):
         if opts.workers is not None and opts.workers < 1:
             parser.error(f'--workers {opts.workers}: must be >= 1')
         options = replay_options(opts)
-        from gear_twin.replay import window_steps
+        from gear_twin.bag.replay import window_steps
         window_steps(gearset.model.internal_rate, opts.output_rate)   # fail before a cluster
         with _client(opts) as client:
             link = _dashboard(client)
@@ -90,7 +90,7 @@ class _client:
 
     def __enter__(self):
         from distributed import Client
-        from gear_twin.fleet import local_cluster
+        from gear_twin.bag.fleet import local_cluster
         o = self.opts
         if o.scheduler:
             try:

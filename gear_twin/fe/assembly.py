@@ -49,7 +49,7 @@ class Elasticity:
 
     @classmethod
     def from_material(cls, material):
-        """Build from a gear_twin.params.Material."""
+        """Build from a gear_twin.model.params.Material."""
         return cls(material.youngs_modulus, material.poisson_ratio, material.density)
 
 

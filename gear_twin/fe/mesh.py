@@ -6,7 +6,7 @@ assembly, solve and export code consume. gmsh is imported inside the functions o
 of gear_twin runs without it.
 
 Geometry and placement
-    Each gear is the rack-generated outline of ``gear_twin.fe.profile`` (exact involute flanks,
+    Each gear is the rack-generated outline of ``gear_twin.model.profile`` (exact involute flanks,
     trochoidal root fillets, tip and root circles) with its bore, and, when ``gear.web`` is set, a
     recess of depth (b - web.thickness) / 2 on both faces between web.hub_radius and
     web.rim_radius. The outline is extruded along z over z in [-b/2, b/2] (mid-plane z = 0) and
@@ -18,8 +18,8 @@ Geometry and placement
     flanks). The pinion drives counter-clockwise (+z), the wheel turns clockwise; the line of
     action runs from T1 = r_b1 (cos a_w, -sin a_w) towards T2 = (a, 0) + r_b2 (-cos a_w, sin a_w),
     the path of contact from A (s = 0, wheel tip) to E (s = g_alpha, pinion tip), as in
-    ``gear_twin.geometry``. Drive flanks are the counter-clockwise (+psi) flank of every tooth
-    of both gears. Pinion tooth 0 and wheel tooth 0 are the *reference teeth*: their drive
+    ``gear_twin.model.geometry``. Drive flanks are the counter-clockwise (+psi) flank of every
+    tooth of both gears. Pinion tooth 0 and wheel tooth 0 are the *reference teeth*: their drive
     flanks touch each other in this position at ``metadata['reference_contact_s']``.
 
 Arrays of ``GearMesh``
@@ -77,8 +77,8 @@ from dataclasses import dataclass, field
 import math
 import time
 
-from gear_twin.fe import profile as prof
-from gear_twin.geometry import pair_geometry
+from gear_twin.model import profile as prof
+from gear_twin.model.geometry import pair_geometry
 import numpy as np
 
 GEARS = ('pinion', 'wheel')
@@ -525,7 +525,7 @@ def _radial_size_field(gmsh, volume, centre, r_in, r_out, size_out, size_in):
 def _tooth_contact_s(geom, gear_idx, angles, z, pitch_thickness, pitch_radius, base_radius,
                      alpha):
     """Position s on the line of action where each tooth's drive flank crosses it (m)."""
-    from gear_twin.geometry import involute
+    from gear_twin.model.geometry import involute
     psi_b = pitch_thickness / (2.0 * pitch_radius) + float(involute(alpha))
     aw = geom.working_pressure_angle
     if gear_idx == 0:

@@ -33,8 +33,8 @@ import math
 import time
 
 from gear_twin.fe import mesh as fm
-from gear_twin.fe import profile as prof
-from gear_twin.geometry import pair_geometry
+from gear_twin.model import profile as prof
+from gear_twin.model.geometry import pair_geometry
 import numpy as np
 from scipy.spatial import cKDTree
 

@@ -1,0 +1,1444 @@
+"""
+Two-mass dynamics of a spur mesh (paper eqs. 13-20), exact piecewise-analytic stepping.
+
+Time-varying stiffness, backlash, STE and modal body oscillators, in one compiled kernel.
+
+Model. The paper's eq. 18 in x1 = r_b1 theta1, x2 = r_b2 theta2,
+
+    m_r1 x1'' + c (x1' - x2') + k (x1 - x2) =  F_n(t)
+    m_r2 x2'' - c (x1' - x2') - k (x1 - x2) = -F_n(t),    F_n = T1 / r_b1,
+
+(paper: c0 = mesh stiffness k here, paper's k = mesh damping c here) separates exactly into the
+centre of mass m_r1 x1 + m_r2 x2, which has no net force (the double root lambda = 0 of eq. 20),
+and the mesh deflection x = x1 - x2:
+
+    m_e x'' + F_mesh = F_n(t),   m_e = m_r1 m_r2 / (m_r1 + m_r2),
+    F_mesh = k_m(phi) (x - e(phi) - d) + c x'   in contact, 0 when separated,
+
+with d = 0 on the drive flank and d = -b on the back flank (dead zone of total backlash b > 0;
+b = 0 means permanent contact, the paper's linear model). The code integrates x, the rigid
+motion being the speed input: the mesh phase obeys dphi/dt = z1 omega1 / (2 pi).
+N modal body oscillators are driven one-way by the mesh force:
+q_i'' + 2 zeta_i w_i q_i' + w_i^2 q_i = P_i(phi) F_mesh(t).
+
+Inputs and holds. Samples arrive on the internal grid (sample k at t_state + (k + 1) dt).
+Torque is first-order hold (linear between consecutive samples, the previous one kept in the
+state); speed likewise, so the phase advances by the trapezoid dt (f_k-1 + f_k) / 2 per step and
+runs linearly in time inside a step (exact for constant speed).
+
+Stepping. Within one step the mesh equation is linear with constant coefficients between two
+kinds of switching instants: stiffness breakpoints of the (piecewise-constant) stiffness curve,
+whose times follow from the phase, and contact changes, located as roots of the gap function by
+a safeguarded Newton iteration on the closed-form solution. Between them the solution is exact:
+closed-form matrix exponential of the 2x2 system plus exact particular solutions for the linear
+force ramp and each STE harmonic. The modal oscillators (complex first-order form
+eta' = lambda eta + u) are propagated with the exact exponential of each mode and an exponential
+quadrature for the force: u is interpolated by a degree-4 polynomial on 5 Gauss-Lobatto nodes of
+each piece and integrated exactly against e^{lambda (h - s)} (phi-functions), so the modal error
+is that of the force interpolation only (measured in bench/dynamics.py). Pieces are split at
+every switching instant, so the interpolated force is smooth on each piece. A 'linear' modal
+participation (ModalSet.interpolation) is not smooth at its nodes: there the quadrature uses
+the line of the interval holding the piece start and adds, for every node crossed inside the
+piece, the slope change kappa times int e^{lambda (h - s)} (s - s_k) F(s) ds in closed form
+(Taylor series of the exponential with precomputed (lambda dt)^d / d!, or the exact upward
+recurrence for |lambda (h - s_k)| > 2), so steps and steep sections of P cost one such term per
+node and no accuracy (measured against solve_ivp cut at the nodes: 1e-9).
+Everything runs in one numba kernel per block; there is no per-sample Python.
+
+Approximations (everything else is exact to rounding): a tabulated ('linear') stiffness curve is
+integrated as its adaptive staircase (StiffnessCurve.staircase: cell means, level within
+STAIRCASE_TOLERANCE = 0.5 % of the mean stiffness; force error ~3x that, measured in
+test_dynamics); the modal force is interpolated
+(degree 4 per piece, ~1e-8 relative at 20 modes up to 9 kHz, measured); a contact change is
+detected when the gap changes sign between consecutive Lobatto nodes (dt/4 apart), so a
+separation shorter than that which opens and closes between two nodes is missed; the STE phase
+runs at the step's mean mesh frequency (exact for constant speed).
+"""
+
+import cmath
+from dataclasses import dataclass
+import math
+
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
+                                            StiffnessCurve, transmission_error, TransmissionError)
+from gear_twin.model.pair_kernel import N_CACHE, pair_kernel
+from gear_twin.model.pairs import PairTable
+from gear_twin.model.params import ConfigError
+import numba
+import numpy as np
+
+# Gauss-Lobatto nodes on [0, 1] (5 points): the modal force is a degree-4 polynomial per piece.
+LOBATTO = np.array([0.0, 0.5 - math.sqrt(21.0) / 14.0, 0.5, 0.5 + math.sqrt(21.0) / 14.0, 1.0])
+NN = 5                        # number of nodes, a compile-time constant of the kernel
+GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
+TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
+LOW_LOAD_FRACTION = 0.01      # |F_s| below this fraction of the rated force: K reported as 1
+KINK_TAYLOR_LIMIT = 2.0       # |lambda| (h - s_k) up to this: Taylor series; above: closed form
+
+
+def _lagrange_phi_coefficients(nodes):
+    """Return C[j, m] = a_jm m! with l_j(xi) = sum_m a_jm xi^m the Lagrange basis on nodes."""
+    n = nodes.size
+    vander = np.vander(nodes, n, increasing=True)
+    a = np.linalg.inv(vander).T
+    return a * np.array([math.factorial(m) for m in range(n)])
+
+
+PHI_COEFFICIENTS = _lagrange_phi_coefficients(LOBATTO)
+# Monomial coefficients of the node interpolant: g = MONOMIAL @ values, p(x) = sum_b g_b x^b.
+MONOMIAL = np.linalg.inv(np.vander(LOBATTO, LOBATTO.size, increasing=True))
+INV_FACTORIAL = np.array([1.0 / math.factorial(j) for j in range(LOBATTO.size + 2)])
+
+
+@dataclass(frozen=True, eq=False)
+class ModalSet:
+    """
+    Modal body oscillators driven by the mesh force.
+
+    frequencies_hz (N,) undamped natural frequencies (Hz); damping_ratio (N,) in [0, 1);
+    phase (P,) ascending mesh phases in [0, 1); participation (N, P): modal force of mode i per
+    newton of total mesh force at each phase (mass-normalised modes, 1/sqrt(kg)).
+    interpolation between the phases, periodic:
+
+    - 'linear': piecewise linear. The dynamics integrate it exactly at every node (the slope
+      change at each node crossed inside a step is added in closed form), so steep sections
+      and steps (two samples a tiny phase apart) are fine and the interpolant never leaves the
+      range of the samples. Use this for FE participation (load-share steps at the pair
+      entry and exit).
+    - 'spline': periodic cubic spline (C2), for smooth participation only: near a steep change
+      it overshoots by about (grid step) / (width of the change) times the change (an 8 %
+      step over 2e-9 of phase on a 64-point grid gave P 1e5 times too large, measured).
+    """
+
+    frequencies_hz: np.ndarray
+    damping_ratio: np.ndarray
+    phase: np.ndarray
+    participation: np.ndarray
+    interpolation: str = 'spline'
+
+    def __post_init__(self):
+        if self.interpolation not in ('spline', 'linear'):
+            raise ValueError(f'ModalSet.interpolation = {self.interpolation!r}: allowed spline,'
+                             ' linear')
+        f = np.array(self.frequencies_hz, dtype=float).reshape(-1)
+        z = np.array(self.damping_ratio, dtype=float).reshape(-1)
+        ph = np.array(self.phase, dtype=float).reshape(-1)
+        p = np.array(self.participation, dtype=float)
+        if z.size == 1 and f.size > 1:
+            z = np.full(f.size, z[0])
+        if not (np.all(np.isfinite(f)) and np.all(f > 0.0)):
+            raise ValueError('ModalSet.frequencies_hz: must be finite and > 0 Hz')
+        if z.shape != f.shape or not (np.all(z >= 0.0) and np.all(z < 1.0)):
+            raise ValueError(f'ModalSet.damping_ratio: {z.size} values in [0, 1) needed,'
+                             f' one per mode ({f.size})')
+        if ph.size < 1 or not (np.all(np.isfinite(ph)) and ph[0] >= 0.0 and ph[-1] < 1.0
+                               and np.all(np.diff(ph) > 0.0)):
+            raise ValueError('ModalSet.phase: must be strictly ascending in [0, 1)')
+        if p.shape != (f.size, ph.size) or not np.all(np.isfinite(p)):
+            raise ValueError(f'ModalSet.participation: shape {p.shape}, must be finite with shape'
+                             f' (modes, phases) = ({f.size}, {ph.size})')
+        for name, arr in (('frequencies_hz', f), ('damping_ratio', z), ('phase', ph),
+                          ('participation', p)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def n_modes(self):
+        """Return the number of modes N."""
+        return self.frequencies_hz.size
+
+    def interpolant(self):
+        """
+        Return the periodic interpolant P(phase) -> (..., N) of the samples.
+
+        It carries `knots` (P + 1,) (the phases and phase[0] + 1) and `coefficients`
+        (4, P, N): on [knots[j], knots[j + 1]] P = ((c0 d + c1) d + c2) d + c3, d = phase -
+        knots[j] (c0 = c1 = 0 for 'linear').
+        """
+        x = np.concatenate([self.phase, [self.phase[0] + 1.0]])
+        y = np.concatenate([self.participation, self.participation[:, :1]], axis=1).T
+        if self.phase.size == 1 or self.interpolation == 'linear':
+            coef = np.zeros((4, x.size - 1, self.n_modes))
+            coef[2] = np.diff(y, axis=0) / np.diff(x)[:, None]
+            coef[3] = y[:-1]
+
+            def evaluate(ph):
+                ph = np.mod(np.asarray(ph, dtype=float), 1.0)
+                return np.stack([np.interp(ph, x[:-1], y[:-1, i], period=1.0)
+                                 for i in range(self.n_modes)], axis=-1)
+        else:
+            from scipy.interpolate import CubicSpline
+
+            cs = CubicSpline(x, y, bc_type='periodic', axis=0)
+            coef = cs.c
+
+            def evaluate(ph):
+                ph = np.mod(np.asarray(ph, dtype=float), 1.0)
+                return cs(np.where(ph < x[0], ph + 1.0, ph))
+        evaluate.coefficients = coef
+        evaluate.knots = x
+        return evaluate
+
+    def spline(self):
+        """Return the interpolant (alias of `interpolant`, whatever the interpolation)."""
+        return self.interpolant()
+
+    def __call__(self, phase):
+        """Return the participation (..., N) at mesh phase phase."""
+        return self.interpolant()(phase)
+
+    def simplified(self, tolerance=1e-4):
+        """
+        Return a 'linear' ModalSet with the nodes that linear interpolation does not need.
+
+        A node is dropped when the chord between the kept neighbours stays within
+        tolerance * max|P_i| of every mode's samples in between (greedy, in phase order), so
+        the result differs from the linear interpolant of the samples by at most that; each
+        node is a kink the dynamics integrate, so fewer nodes cost less.
+        """
+        ph, p = self.phase, self.participation
+        if ph.size < 3:
+            return ModalSet(self.frequencies_hz, self.damping_ratio, ph, p, 'linear')
+        scale = tolerance * np.maximum(np.max(np.abs(p), axis=1), 1e-300)[:, None]
+        keep, anchor = [0], 0
+        for j in range(2, ph.size + 1):
+            # Chord from the anchor to node j (j = ph.size: node 0 one period on).
+            xe = ph[j] if j < ph.size else ph[0] + 1.0
+            ye = p[:, j] if j < ph.size else p[:, 0]
+            mid = slice(anchor + 1, j)
+            w = (ph[mid] - ph[anchor]) / (xe - ph[anchor])
+            chord = p[:, anchor, None] + (ye - p[:, anchor])[:, None] * w[None, :]
+            if np.any(np.abs(chord - p[:, mid]) > scale):
+                anchor = j - 1
+                keep.append(anchor)
+        keep = np.array(keep)
+        return ModalSet(self.frequencies_hz, self.damping_ratio, ph[keep], p[:, keep], 'linear')
+
+    def truncated(self, n):
+        """Return the first n modes."""
+        return ModalSet(self.frequencies_hz[:n], self.damping_ratio[:n], self.phase,
+                        self.participation[:n], self.interpolation)
+
+
+@dataclass(frozen=True, eq=False)
+class MeshModel:
+    """The mesh model that `advance` integrates (SI units)."""
+
+    reduced_mass_pinion: float          # m_r1 = J1 / r_b1^2 (kg)
+    reduced_mass_wheel: float           # m_r2 = J2 / r_b2^2 (kg)
+    stiffness: StiffnessCurve           # k_m(phi) (N/m); its mean is the paper's c0
+    mesh_damping: float                 # c, the paper's k (N s/m)
+    base_radius_pinion: float           # r_b1 (m)
+    pinion_teeth: int                   # z1 (-)
+    internal_rate: float = 50000.0      # integration and output rate (Hz)
+    backlash: float = 0.0               # total backlash b along the line of action (m); 0: none
+    transmission_error: TransmissionError = None   # STE e(phi) (m); None: no excitation
+    modal: ModalSet = None              # body modes driven by the mesh force; None: none
+    rated_force: float = 1.0            # rated static mesh force T1n / r_b1 (N)
+    pairs: PairTable = None             # pair model F = sum k_j max(0, delta - r_j); None: k_m
+    pair_participation: np.ndarray = None   # (J, P, 2, N) modal force per N of pair j's force
+
+    def __post_init__(self):
+        def check(name, value, low, high=math.inf, low_open=True):
+            ok = math.isfinite(value) and (value > low if low_open else value >= low) \
+                and value <= high
+            if not ok:
+                br = '(' if low_open else '['
+                raise ConfigError(f'MeshModel.{name} = {value!r}: allowed range {br}{low:g},'
+                                  f' {high:g}]')
+        check('reduced_mass_pinion', self.reduced_mass_pinion, 0.0)
+        check('reduced_mass_wheel', self.reduced_mass_wheel, 0.0)
+        check('mesh_damping', self.mesh_damping, 0.0, low_open=False)
+        check('base_radius_pinion', self.base_radius_pinion, 0.0)
+        check('pinion_teeth', self.pinion_teeth, 0.0)
+        check('internal_rate', self.internal_rate, 0.0)
+        check('backlash', self.backlash, 0.0, low_open=False)
+        check('rated_force', self.rated_force, 0.0)
+        if not isinstance(self.stiffness, StiffnessCurve):
+            raise ConfigError('MeshModel.stiffness: must be a StiffnessCurve')
+        if self.transmission_error is not None \
+                and not isinstance(self.transmission_error, TransmissionError):
+            raise ConfigError('MeshModel.transmission_error: must be a TransmissionError')
+        if self.modal is not None and not isinstance(self.modal, ModalSet):
+            raise ConfigError('MeshModel.modal: must be a ModalSet or None')
+        if self.pairs is not None:
+            _check_pairs(self)
+        object.__setattr__(self, '_tables', _build_tables(self))
+        if self.pairs is not None:
+            self._tables.update(_build_pair_tables(self))
+
+    @property
+    def dt(self):
+        """Return the internal time step (s)."""
+        return 1.0 / self.internal_rate
+
+    @property
+    def equivalent_mass(self):
+        """m_e = m_r1 m_r2 / (m_r1 + m_r2) (kg)."""
+        m1, m2 = self.reduced_mass_pinion, self.reduced_mass_wheel
+        return m1 * m2 / (m1 + m2)
+
+    @property
+    def mean_stiffness(self):
+        """Return the paper's c0, the mean mesh stiffness over the mesh cycle (N/m)."""
+        return self.stiffness.mean
+
+    @property
+    def natural_frequency_hz(self):
+        """Undamped mesh natural frequency sqrt(c0 / m_e) / (2 pi) (Hz)."""
+        return math.sqrt(self.mean_stiffness / self.equivalent_mass) / (2.0 * math.pi)
+
+    @property
+    def damping_ratio(self):
+        """Mesh damping ratio c / (2 sqrt(c0 m_e)) (-)."""
+        return self.mesh_damping / (2.0 * math.sqrt(self.mean_stiffness * self.equivalent_mass))
+
+    @property
+    def n_modes(self):
+        """Return the number of modal oscillators."""
+        return 0 if self.modal is None else self.modal.n_modes
+
+
+def build_model(gearset, basis=None, modal=None, geom=None):
+    """
+    Build the MeshModel of a GearSet.
+
+    Stiffness from gearset.model.stiffness_model ('tabulated' takes the basis's phase_grid and
+    mesh_stiffness); damping from the coefficient if given, else from the ratio of the mean
+    stiffness: c = 2 zeta sqrt(c0 m_e); STE from model.transmission_error; modal oscillators
+    from the ModalSet `modal` (truncated to model.n_modes).
+    """
+    geom = geom if geom is not None else pair_geometry(gearset)
+    iso = iso_mesh_stiffness(gearset, geom)
+    curve = mesh_stiffness_curve(gearset, geom, iso, basis)
+    m1, m2 = geom.pinion.reduced_mass, geom.wheel.reduced_mass
+    m_e = m1 * m2 / (m1 + m2)
+    d = gearset.damping
+    if d.mesh_damping_coefficient is not None:
+        c = float(d.mesh_damping_coefficient)
+    else:
+        c = 2.0 * d.mesh_damping_ratio * math.sqrt(curve.mean * m_e)
+    opts = gearset.model
+    ste = transmission_error(opts.transmission_error) if opts.transmission_error else None
+    if modal is not None and modal.n_modes > opts.n_modes:
+        modal = modal.truncated(opts.n_modes)
+    if modal is not None and modal.n_modes == 0:
+        modal = None
+    pairs = participation = None
+    if opts.stiffness_model == 'ltca':
+        from gear_twin.model.tooth_contact import pair_table
+
+        pairs = pair_table(gearset, geom, iso, basis)
+        if modal is not None and basis is not None:
+            pairs, participation = pair_participation_from_basis(pairs, basis, modal.n_modes)
+    return MeshModel(reduced_mass_pinion=float(m1), reduced_mass_wheel=float(m2),
+                     stiffness=curve, mesh_damping=c,
+                     base_radius_pinion=geom.pinion.base_radius,
+                     pinion_teeth=gearset.pinion.teeth, internal_rate=opts.internal_rate,
+                     backlash=opts.backlash, transmission_error=ste, modal=modal,
+                     rated_force=gearset.rating.torque / geom.pinion.base_radius,
+                     pairs=pairs, pair_participation=participation)
+
+
+def _simplified_nodes(x, y, tolerance):
+    """Return the indices of the nodes of y (N, S) over x that linear interpolation needs."""
+    scale = tolerance * np.maximum(np.max(np.abs(y), axis=1), 1e-300)[:, None]
+    keep, anchor = [0], 0
+    for j in range(2, x.size):
+        w = (x[anchor + 1:j] - x[anchor]) / (x[j] - x[anchor])
+        chord = y[:, anchor, None] + (y[:, j] - y[:, anchor])[:, None] * w[None, :]
+        if np.any(np.abs(chord - y[:, anchor + 1:j]) > scale):
+            anchor = j - 1
+            keep.append(anchor)
+    keep.append(x.size - 1)
+    return np.unique(keep)
+
+
+def pair_participation_from_basis(table, basis, n_modes, tolerance=1e-4):
+    """
+    Return (table, participation (J, P, 2, N)): each pair's modal force per newton on it.
+
+    Mode i of a unit normal force on pair j at its contact position s_j (the basis's
+    participation of pinion and wheel tooth, summed, at s_j clipped to the basis's s range:
+    the approach and recess zones take the end values). The basis is linear in s between its
+    nodes; the nodes that linear interpolation needs (within tolerance x max|P_i|) become cell
+    boundaries of the table (refined where a slot's position crosses one), so the
+    participation is exactly linear in phase inside every cell.
+    """
+    s_grid = np.asarray(basis.s_grid, dtype=float)
+    tot = np.asarray(basis.participation, dtype=float).sum(axis=2)[:n_modes]      # (N, S)
+    keep = _simplified_nodes(s_grid, tot, tolerance)
+    s_keep = s_grid[keep]
+    cut = []
+    pos = table.position
+    start, width = table.phase, table.cell_end - table.phase
+    for j in range(table.n_slots):
+        s0, s1 = pos[j, :, 0], pos[j, :, 1]
+        for sk in s_keep[1:-1]:
+            inside = (np.minimum(s0, s1) < sk) & (sk < np.maximum(s0, s1))
+            w = (sk - s0[inside]) / (s1[inside] - s0[inside])
+            cut.append(start[inside] + w * width[inside])
+    cut = np.concatenate(cut) if cut else np.zeros(0)
+    # Not closer than 1e-9 of phase to an existing boundary (no sliver cells).
+    near = np.min(np.abs(cut[:, None] - np.concatenate([table.phase, [1.0]])[None, :]),
+                  axis=1) if cut.size else np.zeros(0)
+    fine = table.refined(cut[near > 1e-9])
+    sc = np.clip(fine.position, s_grid[0], s_grid[-1])                 # (J, P, 2)
+    part = np.stack([np.interp(sc, s_keep, tot[i, keep]) for i in range(tot.shape[0])],
+                    axis=-1)
+    return fine, part
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's eq. 18 / 20
+
+def paper_matrices(model):
+    """Return M, C, K (2x2) of eq. 18 with c0 = the mean mesh stiffness, C from mesh_damping."""
+    one = np.array([[1.0, -1.0], [-1.0, 1.0]])
+    mass = np.diag([model.reduced_mass_pinion, model.reduced_mass_wheel])
+    return mass, model.mesh_damping * one, model.mean_stiffness * one
+
+
+def characteristic_polynomial(model):
+    """
+    Return the coefficients (highest power first) of eq. 20's determinant in lambda.
+
+    det [[m1 l^2 + c l + c0, -c0 - c l], [-c l - c0, m2 l^2 + c l + c0]], expanded numerically
+    from its entries by polynomial products.
+    """
+    mass, damp, stiff = paper_matrices(model)
+    entry = [[np.array([mass[i, j], damp[i, j], stiff[i, j]]) for j in range(2)]
+             for i in range(2)]
+    return np.polysub(np.polymul(entry[0][0], entry[1][1]), np.polymul(entry[0][1], entry[1][0]))
+
+
+def characteristic_roots(model):
+    """Return eq. 20's four roots in closed form: 0, 0 and (-c +- sqrt(c^2 - 4 m_e c0))/(2 m_e)."""
+    m_e, c, c0 = model.equivalent_mass, model.mesh_damping, model.mean_stiffness
+    disc = np.sqrt(complex(c * c - 4.0 * m_e * c0))
+    return np.array([0.0, 0.0, (-c + disc) / (2.0 * m_e), (-c - disc) / (2.0 * m_e)])
+
+
+def characteristic_roots_numeric(model):
+    """Return eq. 20's roots found numerically (np.roots of the determinant polynomial)."""
+    return np.roots(characteristic_polynomial(model)).astype(complex)
+
+
+def static_deflection(model, torque, phase=None):
+    """Return the static mesh deflection F / k (m) at the mean stiffness c0 or at k_m(phase)."""
+    k = model.mean_stiffness if phase is None else model.stiffness(phase)
+    return torque / model.base_radius_pinion / k
+
+
+# ---------------------------------------------------------------------------------------------
+# State and block API
+
+def _state_slot(index, doc, kind=float):
+    """Return a property stored in DynamicsState._st[index] (kind int, float or optional)."""
+    if kind is int:
+        def get(self):
+            return int(self._st[index])
+    elif kind is None:
+        def get(self):
+            v = float(self._st[index])
+            return None if math.isnan(v) else v
+    else:
+        def get(self):
+            return float(self._st[index])
+
+    def put(self, value):
+        self._st[index] = math.nan if value is None else value
+    return property(get, put, doc=doc)
+
+
+class DynamicsState:
+    """
+    Mutable state of the mesh model between blocks.
+
+    time (s), mesh_phase in [0, 1), deflection x (m) and rate (m/s), contact regime (1 drive,
+    0 separated, -1 back flank), the modal oscillators in complex first-order form
+    eta = q' - conj(lambda) q (q, q' available as modal_q, modal_qd), and the last input samples
+    (first-order hold; None before the first block).
+
+    Storage: the scalars live in one float array in the kernel's layout and eta in two real
+    arrays, updated in place by the compiled kernel (no packing per block); the attributes
+    are properties over them. modal_eta returns a new complex array on every read: assign it
+    to change the state.
+    """
+
+    time = _state_slot(0, 'Time of the last sample (s).')
+    mesh_phase = _state_slot(1, 'Mesh phase in [0, 1) at time.')
+    deflection = _state_slot(2, 'Mesh deflection x (m).')
+    deflection_rate = _state_slot(3, 'Mesh deflection rate (m/s).')
+    last_torque = _state_slot(4, 'Last torque sample (N m), None before the first.', None)
+    last_speed = _state_slot(5, 'Last speed sample (rad/s), None before the first.', None)
+    contact = _state_slot(6, 'Contact regime: 1 drive flank, 0 separated, -1 back flank.', int)
+    mesh_cycle = _state_slot(7, 'Mesh cycles (phase wraps) since reset (pair model).', int)
+
+    def __init__(self, model):
+        self._model = model
+        # time, phase, x, x', last torque (NaN: none), last speed (NaN: none), contact.
+        self._st = np.zeros(8)
+        n_slots = 0 if model.pairs is None else model.pairs.n_slots
+        self._act = np.zeros(n_slots, dtype=np.int8)    # pair states: 1 drive, 0, -1 back
+        self._ecache = np.zeros((N_CACHE, LOBATTO.size, 4))
+        self._ckey = np.zeros(N_CACHE)
+        self._er = np.zeros(model.n_modes)       # eta.real
+        self._ei = np.zeros(model.n_modes)       # eta.imag
+        self.reset()
+
+    @property
+    def modal_eta(self):
+        """Return the modal state eta (N,) complex (a new array)."""
+        return self._er + 1j * self._ei
+
+    @modal_eta.setter
+    def modal_eta(self, eta):
+        eta = np.asarray(eta, dtype=complex).reshape(-1)
+        if eta.shape != self._er.shape:
+            raise ValueError(f'DynamicsState.modal_eta: shape {eta.shape}, expected'
+                             f' {self._er.shape}')
+        self._er[:] = eta.real
+        self._ei[:] = eta.imag
+
+    def reset(self, torque=None, phase=0.0, speed=None, time=0.0):
+        """
+        Reset to rest at time `time` and mesh phase `phase`.
+
+        With a torque (N m), start from the static equilibrium under that torque (deflection
+        F / k_m(phase), modes at their static response), so no start-up transient rings;
+        without, from zero deflection. speed (rad/s) sets the held speed sample.
+        """
+        m = self._model
+        self.time = float(time)
+        self.mesh_phase = float(np.mod(phase, 1.0))
+        self.deflection = 0.0
+        self.deflection_rate = 0.0
+        self.contact = 1
+        self._er[:] = 0.0
+        self._ei[:] = 0.0
+        self.last_torque = None
+        self.last_speed = None if speed is None else float(speed)
+        self.mesh_cycle = 0
+        self._act[:] = 0
+        self._ckey[:] = 0.0
+        if m.pairs is not None:
+            self.contact = 0
+            if torque is not None:
+                self._reset_pairs(float(torque))
+            return
+        if torque is not None:
+            force = float(torque) / m.base_radius_pinion
+            k = float(m.stiffness(self.mesh_phase))
+            e = 0.0 if m.transmission_error is None else float(
+                m.transmission_error(self.mesh_phase))
+            self.deflection = force / k + e
+            self.last_torque = float(torque)
+            if m.modal is not None:
+                t = m._tables
+                p = m.modal(self.mesh_phase)
+                q = p * force / t['omega'] ** 2
+                self.modal_eta = -np.conj(t['lam']) * q
+
+    def _reset_pairs(self, torque):
+        """Set the static equilibrium of the pair model: F(delta, phi) = T / r_b1, exactly."""
+        m = self._model
+        table, phase = m.pairs, self.mesh_phase
+        force = torque / m.base_radius_pinion
+        e = 0.0 if m.transmission_error is None else float(m.transmission_error(phase))
+        self.last_torque = torque
+        if force == 0.0:
+            self.deflection = e
+            return
+        # Drive flank for a positive force; the mirrored back flank (delta + b < 0) otherwise.
+        d = table.static_deflection(abs(force), phase)
+        delta = d if force > 0.0 else -m.backlash - d
+        self.deflection = delta + e
+        r = table.separation_at(phase)
+        k = table.stiffness_at(phase)
+        d = d - table.series_compliance * abs(force)        # pair deflection delta_p
+        touch = np.isfinite(r) & (k > 0.0) & (d - r > 0.0)
+        self._act[:] = np.where(touch, 1 if force > 0.0 else -1, 0)
+        self.contact = 1 if force > 0.0 else -1
+        if m.modal is not None:
+            t = m._tables
+            fj = np.where(touch, k * (d - np.where(touch, r, 0.0)), 0.0) * np.sign(force)
+            p = pair_participation_at(m, phase)                      # (J, N)
+            q = (fj @ p) / t['omega'] ** 2
+            self.modal_eta = -np.conj(t['lam']) * q
+
+    @property
+    def pair_states(self):
+        """Return the state of each pair slot (J,) int8: 1 drive, 0 open, -1 back flank."""
+        return self._act.copy()
+
+    @property
+    def modal_q(self):
+        """Modal coordinates q (N,)."""
+        t = self._model._tables
+        return self._ei / t['omega_d'] if self._model.modal is not None else np.zeros(0)
+
+    @property
+    def modal_qd(self):
+        """Modal velocities q' (N,)."""
+        if self._model.modal is None:
+            return np.zeros(0)
+        t = self._model._tables
+        return self._er + t['lam'].real * self.modal_q
+
+
+@dataclass(frozen=True, eq=False)
+class DynamicsBlock:
+    """Results of one `advance` block, one entry per input sample (SI units)."""
+
+    t: np.ndarray
+    mesh_phase: np.ndarray
+    mesh_frequency: np.ndarray      # z1 omega1 / (2 pi) (Hz)
+    deflection: np.ndarray          # x (m)
+    deflection_rate: np.ndarray     # x' (m/s)
+    force_dynamic: np.ndarray       # F_d (N)
+    force_static: np.ndarray        # F_s = T1 / r_b1 (N)
+    dynamic_factor: np.ndarray      # F_d / F_s; 1.0 where low_load
+    contact: np.ndarray             # int8: 1 drive flank, 0 separated, -1 back flank
+    modal_q: np.ndarray             # (n, N) modal coordinates
+    low_load: np.ndarray            # bool: |F_s| < 1 % of rated, dynamic_factor set to 1.0
+    stiffness: np.ndarray           # k_m at the sample's phase (N/m); pair model: sum of
+    #                                 the touching pairs' k_j (dF/d delta)
+    pair_force: np.ndarray = None   # pair model: (n, J) force of each pair slot (N)
+    mesh_cycle: np.ndarray = None   # pair model: (n,) mesh cycle of the sample (int64)
+
+
+def advance(model, state, torque, speed):
+    """
+    Advance the state over a block of input samples on the internal grid.
+
+    torque: pinion torque T1 (N m) and speed: pinion speed omega1 (rad/s, >= 0), equal-length
+    1-D arrays; sample k is at state.time + (k + 1) dt. Returns a DynamicsBlock; the state moves
+    to the last sample, so many small blocks give the same result as one big block.
+    """
+    torque = np.ascontiguousarray(torque, dtype=float).reshape(-1)
+    speed = np.ascontiguousarray(speed, dtype=float).reshape(-1)
+    if torque.shape != speed.shape:
+        raise ValueError(f'advance: torque {torque.shape} and speed {speed.shape} must have the'
+                         ' same length')
+    if not (np.all(np.isfinite(torque)) and np.all(np.isfinite(speed))):
+        raise ValueError('advance: torque and speed must be finite')
+    if np.any(speed < 0.0):
+        raise ValueError(f'advance: speed = {speed.min():g} rad/s: allowed range [0, inf)'
+                         ' (the mesh phase runs forward)')
+    n = torque.size
+    nm = model.n_modes
+    t = model._tables
+    out = np.empty((7, n))
+    contact = np.empty(n, dtype=np.int8)
+    modal_q = np.empty((n, nm))
+    if model.pairs is not None:
+        return _advance_pairs(model, state, torque, speed)
+    if n == 0:
+        return _block(model, out, contact, modal_q, torque)
+    if state.last_torque is None:
+        state.last_torque = float(torque[0])
+    if state.last_speed is None:
+        state.last_speed = float(speed[0])
+    # The kernel updates the state's own arrays in place (time, phase, x, x', last samples,
+    # contact; eta real and imaginary parts).
+    st, er, ei = state._st, state._er, state._ei
+    nn, nh = t['nodes'].size, t['ste_a'].size
+    _kernel(model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
+            t['bp'], t['levels'], t['E'], t['ste_a'], t['ste_psi'],
+            1.0 / model.base_radius_pinion, model.pinion_teeth / (2.0 * math.pi),
+            t['lam_re'], t['lam_im'], t['omega_d'], t['p_phase'], t['p_inv'], t['p_values'],
+            t['W_re'],
+            t['W_im'], t['Edt_re'], t['Edt_im'], t['nodes'], t['C'], t['ifact'], st, er, ei,
+            torque, speed, out, contact, modal_q, t['p_linear'], t['T_re'], t['T_im'], t['G'],
+            np.empty(t['T_re'].shape), np.empty(t['T_re'].shape), np.empty(nn),
+            np.empty(t['T_re'].shape[0]), np.empty(t['T_re'].shape[0] + nn), t['R'],
+            np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nh),
+            np.empty(nh), np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)),
+            np.empty((nn + 1, nm)), np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm))
+    return _block(model, out, contact, modal_q, torque)
+
+
+#: Positions of torque and speed in pair_kernel_args (set per call).
+PAIR_TORQUE_ARG, PAIR_SPEED_ARG = 30, 31
+
+
+def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_q):
+    """Return the pair kernel's argument list (the state's own arrays, fresh scratch)."""
+    t = model._tables
+    nm, nj = model.n_modes, model.pairs.n_slots
+    nn, nh = LOBATTO.size, t['ste_a'].size
+    args = [model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
+            model.pairs.series_compliance, 1.0 / model.base_radius_pinion,
+            model.pinion_teeth / (2.0 * math.pi), t['cph'], t['kt'], t['r0t'], t['rst'],
+            t['okt'], t['ste_a'], t['ste_psi'], t['lam_re'], t['lam_im'], t['omega_d'],
+            t['p0t'], t['pst'], t['W_re'], t['W_im'], t['Edt_re'], t['Edt_im'], t['nodes'],
+            t['C'], t['ifact'], state._st, state._act, state._er, state._ei, torque, speed,
+            out, pair_out, contact, modal_q, np.empty(nn), np.empty(nn), np.empty(nn),
+            np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nh), np.empty(nh),
+            np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
+            np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm), state._ecache, state._ckey]
+    assert args[PAIR_TORQUE_ARG] is torque and args[PAIR_SPEED_ARG] is speed
+    return args
+
+
+def _advance_pairs(model, state, torque, speed):
+    n = torque.size
+    nm = model.n_modes
+    nj = model.pairs.n_slots
+    out = np.empty((8, n))
+    pair_out = np.empty((n, nj))
+    contact = np.empty(n, dtype=np.int8)
+    modal_q = np.empty((n, nm))
+    if n:
+        if state.last_torque is None:
+            state.last_torque = float(torque[0])
+        if state.last_speed is None:
+            state.last_speed = float(speed[0])
+        pair_kernel(*pair_kernel_args(model, state, torque, speed, out, pair_out, contact,
+                                      modal_q))
+    block = _block(model, out[:7], contact, modal_q, torque)
+    return DynamicsBlock(**{**block.__dict__, 'pair_force': pair_out,
+                            'mesh_cycle': out[7].astype(np.int64)})
+
+
+def _block(model, out, contact, modal_q, torque):
+    force_static = torque / model.base_radius_pinion
+    low = np.abs(force_static) < LOW_LOAD_FRACTION * model.rated_force
+    factor = np.where(low, 1.0, out[5] / np.where(low, 1.0, force_static))
+    return DynamicsBlock(t=out[0], mesh_phase=out[1], mesh_frequency=out[2], deflection=out[3],
+                         deflection_rate=out[4], force_dynamic=out[5], force_static=force_static,
+                         dynamic_factor=factor, contact=contact, modal_q=modal_q, low_load=low,
+                         stiffness=out[6])
+
+
+# ---------------------------------------------------------------------------------------------
+# Precomputed tables
+
+def _phi_functions(z, n):
+    """Return phi_0..phi_n(z): Taylor + downward recurrence for |z| <= 1, else upward."""
+    out = np.empty(n + 1, dtype=complex)
+    if abs(z) <= 1.0:
+        term = total = INV_FACTORIAL[n] + 0j
+        for j in range(1, 60):
+            term = term * z / (n + j)
+            total += term
+        out[n] = total
+        for j in range(n - 1, -1, -1):
+            out[j] = z * out[j + 1] + INV_FACTORIAL[j]
+    else:
+        out[0] = np.exp(z)
+        for j in range(n):
+            out[j + 1] = (out[j] - INV_FACTORIAL[j]) / z
+    return out
+
+
+def _build_tables(model):
+    bp, levels = model.stiffness.staircase()
+    m_e, c, dt = model.equivalent_mass, model.mesh_damping, model.dt
+    nodes = LOBATTO.copy()
+    table = np.empty((levels.size, nodes.size, 4))
+    for i, k in enumerate(levels):
+        for j, xi in enumerate(nodes):
+            table[i, j] = _k_expm.py_func(float(k), c, m_e, float(xi * dt))
+    ste = model.transmission_error
+    ste_a = np.zeros(0) if ste is None else ste.amplitudes.copy()
+    ste_psi = np.zeros(0) if ste is None else ste.phases.copy()
+    tables = {'bp': np.ascontiguousarray(bp), 'levels': np.ascontiguousarray(levels),
+              'E': table, 'ste_a': ste_a, 'ste_psi': ste_psi, 'nodes': nodes,
+              'C': PHI_COEFFICIENTS.copy(), 'ifact': INV_FACTORIAL.copy(),
+              'G': MONOMIAL.copy()}
+    ms = model.modal
+    if ms is None:
+        tables.update(lam=np.zeros(0, complex), omega=np.zeros(0), omega_d=np.zeros(0),
+                      p_phase=np.array([0.0, 1.0]), p_values=np.zeros((1, 4, 0)), p_inv=1.0,
+                      W=np.zeros((nodes.size, 0), complex), Edt=np.zeros(0, complex),
+                      p_linear=False, T=np.zeros((1, 0), complex), R=np.ones(1 + nodes.size))
+        return _split_complex(tables)
+    omega = 2.0 * np.pi * ms.frequencies_hz
+    zeta = ms.damping_ratio
+    omega_d = omega * np.sqrt(1.0 - zeta ** 2)
+    lam = -zeta * omega + 1j * omega_d
+    n = nodes.size
+    weights = np.empty((n, lam.size), complex)
+    for i, la in enumerate(lam):
+        weights[:, i] = dt * PHI_COEFFICIENTS @ _phi_functions(complex(la * dt), n)[1:]
+    p_phase = np.concatenate([ms.phase, [ms.phase[0] + 1.0]])
+    p_values = np.ascontiguousarray(np.transpose(ms.interpolant().coefficients, (1, 0, 2)))
+    steps = np.diff(p_phase)
+    p_inv = 1.0 / steps[0] if np.allclose(steps, steps[0], rtol=1e-12, atol=0.0) else 0.0
+    # Linear participation: the slope change at a node crossed inside a piece is integrated
+    # in closed form with the Taylor series of e^{lambda h y}; T[d] = (lambda dt)^d / d!.
+    p_linear = ms.interpolation == 'linear' and ms.phase.size > 1
+    zmax = min(float(np.max(np.abs(lam))) * dt, KINK_TAYLOR_LIMIT)
+    n_t, term = 1, 1.0
+    while term / ((n_t + 1.0) * (n_t + 2.0)) > 1e-17 * math.exp(zmax) and n_t < 200:
+        term *= zmax / n_t
+        n_t += 1
+    z = lam * dt
+    powers = np.empty((n_t + 1, lam.size), complex)
+    powers[0] = 1.0
+    for d in range(1, n_t + 1):
+        powers[d] = powers[d - 1] * z / d
+    tables.update(lam=lam, omega=omega, omega_d=omega_d, p_phase=p_phase, p_values=p_values,
+                  p_inv=p_inv, W=weights, Edt=np.exp(lam * dt), p_linear=p_linear, T=powers,
+                  R=1.0 / ((np.arange(n_t + 1 + n) + 1.0) * (np.arange(n_t + 1 + n) + 2.0)))
+    return _split_complex(tables)
+
+
+def _check_pairs(model):
+    table = model.pairs
+    if not isinstance(table, PairTable):
+        raise ConfigError('MeshModel.pairs: must be a PairTable or None')
+    if table.pinion_teeth != model.pinion_teeth:
+        raise ConfigError(f'MeshModel.pairs.pinion_teeth = {table.pinion_teeth}: must equal'
+                          f' pinion_teeth = {model.pinion_teeth}')
+    r = table.separation[np.isfinite(table.separation)]
+    if r.size and r.min() < -0.5 * model.backlash:
+        raise ConfigError(f'MeshModel.pairs.separation: min {r.min():.4g} m below -backlash/2'
+                          f' = {-0.5 * model.backlash:.4g} m (a pair would touch both flanks);'
+                          ' give separations relative to the nominal flank position or raise'
+                          ' model.backlash')
+    pp = model.pair_participation
+    if pp is not None:
+        shape = (table.n_slots, table.n_cells, 2, model.n_modes)
+        pp = np.asarray(pp, dtype=float)
+        if model.modal is None or pp.shape != shape or not np.all(np.isfinite(pp)):
+            raise ConfigError(f'MeshModel.pair_participation: shape {pp.shape}, must be finite'
+                              f' (slots, cells, 2, modes) = {shape} with a ModalSet')
+
+
+def _build_pair_tables(model):
+    """Kernel arrays of the pair model: cells, per-pair k, r and slope, participation."""
+    table = model.pairs
+    cph = np.concatenate([table.phase, [1.0]])
+    width = np.diff(cph)
+    r = table.separation
+    ok = np.isfinite(r[..., 0])
+    r0 = np.where(ok, r[..., 0], 0.0)
+    slope = np.where(ok, (np.where(ok, r[..., 1], 0.0) - r0) / width, 0.0)
+    nj, n_p, nm = table.n_slots, table.n_cells, model.n_modes
+    p0 = np.zeros((nj, n_p, nm))
+    ps = np.zeros((nj, n_p, nm))
+    if nm:
+        pp = _pair_participation_table(model)
+        p0 = pp[:, :, 0, :]
+        ps = (pp[:, :, 1, :] - p0) / width[None, :, None]
+    c = np.ascontiguousarray
+    return {'cph': c(cph), 'kt': c(table.stiffness), 'r0t': c(r0), 'rst': c(slope),
+            'okt': c(ok), 'p0t': c(p0), 'pst': c(ps)}
+
+
+def _pair_participation_table(model):
+    """(J, P, 2, N): the given per-pair participation, or the ModalSet's P(phase) per pair."""
+    if model.pair_participation is not None:
+        return np.asarray(model.pair_participation, dtype=float)
+    table = model.pairs
+    ends = np.stack([table.phase, table.cell_end], axis=-1)          # (P, 2)
+    p = model.modal(ends)                                            # (P, 2, N), periodic
+    return np.broadcast_to(p[None], (table.n_slots,) + p.shape).copy()
+
+
+def pair_participation_at(model, phase):
+    """Return the modal participation (J, N) of each pair slot at mesh phase (linear in a cell)."""
+    table = model.pairs
+    pp = _pair_participation_table(model)
+    frac = float(np.mod(phase, 1.0))
+    cell = int(np.searchsorted(table.phase, frac, side='right') - 1)
+    w = (frac - table.phase[cell]) / (table.cell_end[cell] - table.phase[cell])
+    return pp[:, cell, 0] + (pp[:, cell, 1] - pp[:, cell, 0]) * w
+
+
+def with_pairs(model, table, participation=None):
+    """
+    Return the MeshModel integrating the PairTable `table` (same masses, damping, modes).
+
+    The stiffness curve becomes the table's total (every pair that can touch, cycle 0) for the
+    mean stiffness and natural frequency; the dynamics use the pairs. participation: (J, P, 2, N)
+    modal force of mode i per newton on pair j at each cell's start and end; None: the model's
+    ModalSet P(phase) for every pair (the modal force is then P(phase) times the mesh force).
+    """
+    from dataclasses import replace
+
+    total = table.total_stiffness()[0]
+    curve = StiffnessCurve(phase=table.phase, stiffness=np.maximum(total, 1e-300), kind='step')
+    return replace(model, stiffness=curve, pairs=table, pair_participation=participation)
+
+
+def _split_complex(tables):
+    for key in ('lam', 'W', 'Edt', 'T'):
+        tables[key + '_re'] = np.ascontiguousarray(tables[key].real)
+        tables[key + '_im'] = np.ascontiguousarray(tables[key].imag)
+    return tables
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled kernel
+
+FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': NaNs propagate
+# The kernel runs without Numba's reference counting (_nrt=False: all scratch arrays come from
+# Python) and with its array code written out in the loop body: passing ~25 arrays to helper
+# functions cost ~250 ns per call in reference-count updates and struct copies (measured),
+# more than the arithmetic. Only scalar helpers (and two tiny ones) remain.
+_kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
+_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
+
+
+@_inline
+def _k_expm(k, c, m, s):
+    """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
+    a = -0.5 * c / m
+    b2 = k / m - a * a
+    if b2 > 0.0:
+        b = math.sqrt(b2)
+        cs = math.cos(b * s)
+        sn = math.sin(b * s) / b
+    elif b2 < 0.0:
+        g = math.sqrt(-b2)
+        cs = math.cosh(g * s)
+        sn = math.sinh(g * s) / g
+    else:
+        cs = 1.0
+        sn = s
+    ea = math.exp(a * s)
+    return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+
+
+@_inline
+def _k_search(bp, size, frac):
+    """Index j of the last bp[j] <= frac among bp[:size] (0 if none)."""
+    lo = 0
+    hi = size
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if bp[mid] <= frac:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@_inline
+def _k_ste(ste_a, ste_psi, pa, fbar, s, deriv):
+    """STE e (deriv False) or de/dt (deriv True) at offset s of a piece starting at phase pa."""
+    total = 0.0
+    for h in range(ste_a.size):
+        w = 2.0 * math.pi * (h + 1)
+        arg = w * (pa + fbar * s) + ste_psi[h]
+        if deriv:
+            total += ste_a[h] * w * fbar * math.cos(arg)
+        else:
+            total += ste_a[h] * math.sin(arg)
+    return total
+
+
+@_inline
+def _k_eval(s, regime, m, x0, v0, fa, g1, hx, hv, px0, pxs, e11, e12, e21, e22):
+    """Mesh state (x, v) at offset s of a piece, without the STE harmonics."""
+    if regime == 0:
+        return (x0 + v0 * s + (0.5 * fa * s * s + g1 * s * s * s / 6.0) / m,
+                v0 + (fa * s + 0.5 * g1 * s * s) / m)
+    return e11 * hx + e12 * hv + px0 + pxs * s, e21 * hx + e22 * hv + pxs
+
+
+@_inline
+def _k_gap(s, regime, k, c, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
+           ste_psi, pa, fbar):
+    """Gap delta = x - e and its rate at offset s of a piece (closed form)."""
+    e11 = e12 = e21 = e22 = 0.0
+    if regime != 0:
+        e11, e12, e21, e22 = _k_expm(k, c, m, s)
+    xj, vj = _k_eval(s, regime, m, x, v, fa, g1, hx, hv, px0, pxs, e11, e12, e21, e22)
+    if regime != 0:
+        for hh in range(omh.size):
+            cs = math.cos(omh[hh] * s)
+            sn = math.sin(omh[hh] * s)
+            xj += xh_re[hh] * sn + xh_im[hh] * cs
+            vj += omh[hh] * (xh_re[hh] * cs - xh_im[hh] * sn)
+    if ste_a.size > 0:
+        xj -= _k_ste(ste_a, ste_psi, pa, fbar, s, False)
+        vj -= _k_ste(ste_a, ste_psi, pa, fbar, s, True)
+    return xj, vj
+
+
+@_kernel_jit
+def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi,
+            lam_re, lam_im, omega_d, p_phase, p_inv, p_values, wr, wi, edr, edi, nodes, cmat,
+            ifact, st, er, ei, torque, speed, out, contact_out, modal_q,
+            p_linear, tp_re, tp_im, gmat, tz_re, tz_im, gco, wd, ypw, rcoef,
+            xs, vs, fd, svals, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi):
+    n_steps = torque.size
+    n_lev = levels.size
+    nn = NN
+    nm = lam_re.size
+    nh = ste_a.size
+    n_p = p_phase.size
+    use_bl = backlash > 0.0
+    gap_tol = 1e-18
+    lam_abs_max = 0.0
+    for i in range(nm):
+        lam_abs_max = max(lam_abs_max, math.hypot(lam_re[i], lam_im[i]))
+
+    t = st[0]
+    phi0 = st[1]
+    x = st[2]
+    v = st[3]
+    f_prev = st[4] * rb1inv
+    fz_prev = st[5] * z1_2pi
+    regime = int(st[6])
+    if not use_bl:
+        regime = 1
+
+    for step in range(n_steps):
+        f_cur = torque[step] * rb1inv
+        fz_cur = speed[step] * z1_2pi
+        fbar = 0.5 * (fz_prev + fz_cur)      # mean mesh frequency of the step (Hz)
+        g1 = (f_cur - f_prev) / dt            # force slope (N/s)
+        lev = _k_search(bp, n_lev, phi0)
+        base = 0.0
+        tau = 0.0
+        if use_bl:
+            # Make the contact regime consistent with the gap at the step start.
+            d0 = x
+            if nh > 0:
+                d0 -= _k_ste(ste_a, ste_psi, phi0, fbar, 0.0, False)
+            if d0 > gap_tol:
+                regime = 1
+            elif d0 < -backlash - gap_tol:
+                regime = -1
+            elif (regime == 1 and d0 < -gap_tol) or (regime == -1 and d0 > gap_tol - backlash):
+                regime = 0
+        while tau < dt:
+            tau_bp = 1e300
+            if n_lev > 1 and fbar > 0.0:
+                nxt = bp[lev + 1] if lev + 1 < n_lev else 1.0
+                tau_bp = (base + nxt - phi0) / fbar
+            at_bp = tau_bp < dt
+            if at_bp and tau_bp <= tau:
+                lev += 1
+                if lev == n_lev:
+                    lev = 0
+                    base += 1.0
+                continue
+            h = tau_bp - tau if at_bp else dt - tau
+            k = levels[lev]
+            dr = -backlash if regime == -1 else 0.0
+            pa = phi0 + fbar * tau
+            fa = f_prev + g1 * tau
+            # Exact particular solution of the piece (force ramp + STE harmonics).
+            hx = 0.0
+            hv = 0.0
+            px0 = 0.0
+            pxs = 0.0
+            if regime != 0:
+                pxs = g1 / k
+                px0 = (fa + k * dr) / k - c * g1 / (k * k)
+                sx0 = px0
+                sv0 = pxs
+                for hh in range(nh):
+                    om = 2.0 * math.pi * (hh + 1) * fbar
+                    arg = 2.0 * math.pi * (hh + 1) * pa + ste_psi[hh]
+                    amp = ste_a[hh] * complex(math.cos(arg), math.sin(arg))
+                    xc = k * amp / complex(k - m * om * om, c * om)
+                    xh_re[hh] = xc.real
+                    xh_im[hh] = xc.imag
+                    omh[hh] = om
+                    sx0 += xc.imag
+                    sv0 += om * xc.real
+                hx = x - sx0
+                hv = v - sv0
+                # Flush the decayed transient before it underflows into (slow) subnormals.
+                if abs(hx) < TINY:
+                    hx = 0.0
+                if abs(hv) < TINY:
+                    hv = 0.0
+            fast = (tau == 0.0) and (not at_bp)
+            new_regime = regime
+            event = False
+            for attempt in range(2):
+                # Mesh states at the Lobatto nodes of the piece.
+                xs[0] = x
+                vs[0] = v
+                svals[0] = 0.0
+                for j in range(1, nn):
+                    s = nodes[j] * h
+                    svals[j] = s
+                    if regime != 0:
+                        if fast:
+                            e11 = etab[lev, j, 0]
+                            e12 = etab[lev, j, 1]
+                            e21 = etab[lev, j, 2]
+                            e22 = etab[lev, j, 3]
+                        else:
+                            e11, e12, e21, e22 = _k_expm(k, c, m, s)
+                    else:
+                        e11 = e12 = e21 = e22 = 0.0
+                    xj, vj = _k_eval(s, regime, m, x, v, fa, g1, hx, hv, px0, pxs,
+                                     e11, e12, e21, e22)
+                    if regime != 0:
+                        for hh in range(nh):
+                            cs = math.cos(omh[hh] * s)
+                            sn = math.sin(omh[hh] * s)
+                            xj += xh_re[hh] * sn + xh_im[hh] * cs
+                            vj += omh[hh] * (xh_re[hh] * cs - xh_im[hh] * sn)
+                    xs[j] = xj
+                    vs[j] = vj
+                if attempt == 1 or not use_bl:
+                    break
+                # Contact change inside the piece: scan the node intervals in order for the
+                # gap leaving the regime's bounds, either at a node or, grazing, at an
+                # extremum between two nodes (cubic Hermite estimate from gap and rate,
+                # refined by bisection on the rate when it comes within GRAZE of a bound).
+                jv = -1
+                thr = 0.0
+                lo = 0.0
+                hi = 0.0
+                d_prev = xs[0]
+                r_prev = vs[0]
+                if nh > 0:
+                    d_prev -= _k_ste(ste_a, ste_psi, pa, fbar, 0.0, False)
+                    r_prev -= _k_ste(ste_a, ste_psi, pa, fbar, 0.0, True)
+                for j in range(1, nn):
+                    dj = xs[j]
+                    rj = vs[j]
+                    if nh > 0:
+                        dj -= _k_ste(ste_a, ste_psi, pa, fbar, svals[j], False)
+                        rj -= _k_ste(ste_a, ste_psi, pa, fbar, svals[j], True)
+                    if regime == 1 and dj < 0.0:
+                        jv, thr, new_regime = j, 0.0, 0
+                    elif regime == -1 and dj > -backlash:
+                        jv, thr, new_regime = j, -backlash, 0
+                    elif regime == 0 and dj > 0.0:
+                        jv, thr, new_regime = j, 0.0, 1
+                    elif regime == 0 and dj < -backlash:
+                        jv, thr, new_regime = j, -backlash, -1
+                    if jv >= 0:
+                        lo = svals[j - 1]
+                        hi = svals[j]
+                        break
+                    # Grazing: an extremum inside (svals[j-1], svals[j]) towards a bound.
+                    is_min = r_prev < 0.0 < rj
+                    is_max = r_prev > 0.0 > rj
+                    if (is_min and regime != -1) or (is_max and regime != 1):
+                        ds_ = svals[j] - svals[j - 1]
+                        m0 = r_prev * ds_
+                        m1 = rj * ds_
+                        qa = 6.0 * d_prev + 3.0 * m0 - 6.0 * dj + 3.0 * m1
+                        qb = -6.0 * d_prev - 4.0 * m0 + 6.0 * dj - 2.0 * m1
+                        qc = m0
+                        tt = 0.5
+                        if abs(qa) > 1e-300:
+                            disc = max(qb * qb - 4.0 * qa * qc, 0.0)
+                            r1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
+                            r2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
+                            tt = r1 if 0.0 <= r1 <= 1.0 else r2
+                        elif qb != 0.0:
+                            tt = -qc / qb
+                        tt = min(max(tt, 0.0), 1.0)
+                        ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * d_prev
+                               + (tt ** 3 - 2 * tt ** 2 + tt) * m0
+                               + (-2 * tt ** 3 + 3 * tt ** 2) * dj + (tt ** 3 - tt ** 2) * m1)
+                        if is_min:
+                            bound = 0.0 if regime == 1 else -backlash
+                            near = ext < bound + GRAZE
+                        else:
+                            bound = 0.0 if regime == 0 else -backlash
+                            near = ext > bound - GRAZE
+                        if near:
+                            a_lo = svals[j - 1]
+                            a_hi = svals[j]
+                            for it in range(60):
+                                sm = 0.5 * (a_lo + a_hi)
+                                gx, gv = _k_gap(sm, regime, k, c, m, x, v, fa, g1, hx, hv, px0,
+                                                pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
+                                                ste_psi, pa, fbar)
+                                if (gv < 0.0) == is_min:
+                                    a_lo = sm
+                                else:
+                                    a_hi = sm
+                                if a_hi - a_lo <= 1e-15 * dt:
+                                    break
+                            gx, gv = _k_gap(a_lo, regime, k, c, m, x, v, fa, g1, hx, hv, px0,
+                                            pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
+                                            ste_psi, pa, fbar)
+                            if is_min and gx < bound:
+                                jv, thr = j, bound
+                                new_regime = 0 if regime == 1 else -1
+                            elif is_max and gx > bound:
+                                jv, thr = j, bound
+                                new_regime = 1 if regime == 0 else 0
+                            if jv >= 0:
+                                lo = svals[j - 1]
+                                hi = a_lo
+                                break
+                    d_prev = dj
+                    r_prev = rj
+                if jv < 0:
+                    break
+                event = True
+                # Safeguarded Newton on g(s) = sgn (delta(s) - thr), > 0 in the current regime.
+                sgn = 1.0 if (regime == 1 or new_regime == -1) else -1.0
+                sx = 0.5 * (lo + hi)
+                root = hi
+                for it in range(100):
+                    xj, vj = _k_gap(sx, regime, k, c, m, x, v, fa, g1, hx, hv, px0, pxs,
+                                    xh_re[:nh], xh_im[:nh], omh[:nh], ste_a, ste_psi, pa, fbar)
+                    g = sgn * (xj - thr)
+                    gd = sgn * vj
+                    if g > 0.0:
+                        lo = sx
+                    else:
+                        hi = sx
+                    sn_ = sx - g / gd if gd != 0.0 else 0.5 * (lo + hi)
+                    if not (lo < sn_ < hi):
+                        sn_ = 0.5 * (lo + hi)
+                    if abs(sn_ - sx) <= 1e-14 * dt or hi - lo <= 1e-14 * dt:
+                        root = sn_ if lo < sn_ < hi else hi
+                        break
+                    sx = sn_
+                    root = hi
+                h = root
+                at_bp = False
+                fast = False
+            if nm > 0:
+                # Mesh force at the nodes, then the modal oscillators over the piece:
+                # exact exponential + exponential quadrature of the interpolated modal force,
+                # int_0^h e^{lambda (h - s)} u ds = h sum_m phi_{m+1}(lambda h) b_m,
+                # b_m = sum_j C[j, m] u_j. Loops over modes innermost (they vectorise).
+                for j in range(nn):
+                    if regime != 0:
+                        e_j = 0.0
+                        if nh > 0:
+                            e_j = _k_ste(ste_a, ste_psi, pa, fbar, svals[j], False)
+                        fd[j] = k * (xs[j] - e_j - dr) + c * vs[j]
+                    else:
+                        fd[j] = 0.0
+                jj0 = 0
+                ds0 = 0.0
+                for j in range(nn):
+                    f = fd[j]
+                    if p_linear and j > 0:
+                        # Linear participation: the line of the interval holding the piece
+                        # start, continued; the nodes crossed are added exactly below.
+                        jj = jj0
+                        ds = ds0 + fbar * svals[j]
+                    else:
+                        q = pa + fbar * svals[j]
+                        q = q - math.floor(q)
+                        if q < p_phase[0]:
+                            q += 1.0
+                        if p_inv > 0.0:
+                            jj = min(int((q - p_phase[0]) * p_inv), n_p - 2)
+                        else:
+                            jj = _k_search(p_phase, n_p - 1, q)
+                        ds = q - p_phase[jj]
+                        jj0 = jj
+                        ds0 = ds
+                    c0 = p_values[jj, 0]
+                    c1 = p_values[jj, 1]
+                    c2 = p_values[jj, 2]
+                    c3 = p_values[jj, 3]
+                    uj = uu[j]
+                    for i in range(nm):
+                        uj[i] = f * (((c0[i] * ds + c1[i]) * ds + c2[i]) * ds + c3[i])
+                if fast:
+                    # eta <- e^{lambda dt} eta + sum_j W_j u_j (node loop unrolled: NN fixed).
+                    for i in range(nm):
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        for j in range(NN):
+                            ar += wr[j, i] * uu[j, i]
+                            ai += wi[j, i] * uu[j, i]
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                if not fast:
+                    for mm in range(NN):
+                        for i in range(nm):
+                            acc_b = 0.0
+                            for j in range(NN):
+                                acc_b += cmat[j, mm] * uu[j, i]
+                            bm[mm, i] = acc_b * h
+                    for i in range(nm):
+                        zr[i] = lam_re[i] * h
+                        zi[i] = lam_im[i] * h
+                    zmax = lam_abs_max * h
+                    if zmax <= 1.5:
+                        # Taylor series of phi_n (fixed term count) + downward recurrence.
+                        n_terms = 1
+                        bound = 1.0
+                        while bound > 1e-17 and n_terms < 60:
+                            bound *= zmax / (nn + n_terms)
+                            n_terms += 1
+                        for i in range(nm):
+                            pr[nn, i] = ifact[nn]
+                            pi[nn, i] = 0.0
+                            pr[0, i] = ifact[nn]     # running Taylor term
+                            pi[0, i] = 0.0
+                        for kk in range(1, n_terms):
+                            r = 1.0 / (nn + kk)
+                            for i in range(nm):
+                                a = (pr[0, i] * zr[i] - pi[0, i] * zi[i]) * r
+                                pi[0, i] = (pr[0, i] * zi[i] + pi[0, i] * zr[i]) * r
+                                pr[0, i] = a
+                                pr[nn, i] += a
+                                pi[nn, i] += pi[0, i]
+                        for j in range(nn - 1, -1, -1):
+                            for i in range(nm):
+                                pr[j, i] = zr[i] * pr[j + 1, i] - zi[i] * pi[j + 1, i] + ifact[j]
+                                pi[j, i] = zr[i] * pi[j + 1, i] + zi[i] * pr[j + 1, i]
+                    else:
+                        # Large |lambda h| (low internal rate): upward recurrence is stable.
+                        for i in range(nm):
+                            ez = math.exp(zr[i])
+                            pr[0, i] = ez * math.cos(zi[i])
+                            pi[0, i] = ez * math.sin(zi[i])
+                            den = zr[i] * zr[i] + zi[i] * zi[i]
+                            for j in range(nn):
+                                ar = pr[j, i] - ifact[j]
+                                ai = pi[j, i]
+                                pr[j + 1, i] = (ar * zr[i] + ai * zi[i]) / den
+                                pi[j + 1, i] = (ai * zr[i] - ar * zi[i]) / den
+                    for i in range(nm):
+                        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
+                        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
+                        er[i] = a
+                    for i in range(nm):
+                        ar = er[i]
+                        ai = ei[i]
+                        for mm in range(NN):
+                            ar += pr[mm + 1, i] * bm[mm, i]
+                            ai += pi[mm + 1, i] * bm[mm, i]
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                span = fbar * h
+                if p_linear and span > 0.0:
+                    # Nodes of the linear participation crossed inside the piece: at offset
+                    # s_k the slope in time changes by kappa = (slope_next - slope) fbar, which
+                    # adds kappa int_{s_k}^h e^{lambda (h - s)} (s - s_k) F(s) ds. With
+                    # y = 1 - s/h, Y = 1 - s_k/h and F(1 - y) = sum_b g_b y^b (the node
+                    # interpolant of the force): kappa h^2 sum_d (lambda h)^d / d! w_d,
+                    # w_d = sum_b g_b Y^(d+b+2) / ((d+b+1) (d+b+2)).
+                    jj = jj0
+                    nu = p_phase[jj + 1] - p_phase[jj] - ds0    # phase to the next node
+                    if nu < span:
+                        nd = tp_re.shape[0]
+                        for b in range(nn):
+                            acc_g = 0.0
+                            for j in range(nn):
+                                acc_g += gmat[b, j] * fd[nn - 1 - j]
+                            gco[b] = acc_g
+                        if not fast:
+                            for i in range(nm):
+                                tz_re[0, i] = 1.0
+                                tz_im[0, i] = 0.0
+                            for d in range(1, nd):
+                                rd = h * ifact[1] / d
+                                for i in range(nm):
+                                    zr_ = lam_re[i] * rd
+                                    zi_ = lam_im[i] * rd
+                                    tz_re[d, i] = tz_re[d - 1, i] * zr_ - tz_im[d - 1, i] * zi_
+                                    tz_im[d, i] = tz_re[d - 1, i] * zi_ + tz_im[d - 1, i] * zr_
+                        h2 = h * h
+                        while nu < span:
+                            jn = jj + 1
+                            if jn == n_p - 1:
+                                jn = 0
+                            yy = (span - nu) / span     # > 0 (1 - nu / span may round to 0)
+                            # ypw[n] = Y^(n+2) / ((n+1) (n+2)), n = 0 .. nd + nn - 2.
+                            yp = yy * yy
+                            for r in range(nd + nn - 1):
+                                ypw[r] = yp * rcoef[r]
+                                yp *= yy
+                            for d in range(nd):
+                                acc_w = 0.0
+                                for b in range(nn):
+                                    acc_w += gco[b] * ypw[d + b]
+                                wd[d] = acc_w * h2
+                            sl0 = p_values[jj, 2]
+                            sl1 = p_values[jn, 2]
+                            for i in range(nm):
+                                zr[i] = 0.0
+                                zi[i] = 0.0
+                            if fast:
+                                for d in range(nd):
+                                    wdd = wd[d]
+                                    for i in range(nm):
+                                        zr[i] += tp_re[d, i] * wdd
+                                        zi[i] += tp_im[d, i] * wdd
+                            else:
+                                for d in range(nd):
+                                    wdd = wd[d]
+                                    for i in range(nm):
+                                        zr[i] += tz_re[d, i] * wdd
+                                        zi[i] += tz_im[d, i] * wdd
+                            lim = KINK_TAYLOR_LIMIT / (h * yy)
+                            if lam_abs_max > lim:
+                                # Modes beyond the series' range: closed form with
+                                # E_m = int_0^Y e^{z y} y^m dy = (Y^m e^{zY} - m E_{m-1}) / z
+                                # (upward: stable for |z Y| > 2).
+                                for i in range(nm):
+                                    if math.hypot(lam_re[i], lam_im[i]) > lim:
+                                        zc = complex(lam_re[i] * h, lam_im[i] * h)
+                                        ez = cmath.exp(zc * yy)
+                                        em = (ez - 1.0) / zc
+                                        ym = 1.0
+                                        tot = 0.0j
+                                        for b in range(nn):
+                                            ym *= yy
+                                            en = (ym * ez - (b + 1.0) * em) / zc
+                                            tot += gco[b] * (yy * em - en)
+                                            em = en
+                                        zr[i] = tot.real * h2
+                                        zi[i] = tot.imag * h2
+                            for i in range(nm):
+                                kp = (sl1[i] - sl0[i]) * fbar
+                                er[i] += kp * zr[i]
+                                ei[i] += kp * zi[i]
+                            jj = jn
+                            nu += p_phase[jj + 1] - p_phase[jj]
+            x = xs[nn - 1]
+            v = vs[nn - 1]
+            if at_bp:
+                tau = tau_bp
+                lev += 1
+                if lev == n_lev:
+                    lev = 0
+                    base += 1.0
+            elif event:
+                tau = tau + h
+            else:
+                tau = dt
+            regime = new_regime
+        # Outputs at the sample (end of the step).
+        t = t + dt
+        phi1 = phi0 + fbar * dt
+        phi1 = phi1 - math.floor(phi1)
+        k = levels[_k_search(bp, n_lev, phi1)]
+        fdyn = 0.0
+        if regime != 0:
+            dr = -backlash if regime == -1 else 0.0
+            e1 = 0.0
+            if nh > 0:
+                e1 = _k_ste(ste_a, ste_psi, phi1, 0.0, 0.0, False)
+            fdyn = k * (x - e1 - dr) + c * v
+        out[0, step] = t
+        out[1, step] = phi1
+        out[2, step] = fz_cur
+        out[3, step] = x
+        out[4, step] = v
+        out[5, step] = fdyn
+        out[6, step] = k
+        contact_out[step] = regime
+        for i in range(nm):
+            modal_q[step, i] = ei[i] / omega_d[i]
+        phi0 = phi1
+        f_prev = f_cur
+        fz_prev = fz_cur
+    st[0] = t
+    st[1] = phi0
+    st[2] = x
+    st[3] = v
+    st[4] = torque[n_steps - 1]
+    st[5] = speed[n_steps - 1]
+    st[6] = regime

@@ -1,0 +1,661 @@
+"""
+Compiled kernel of the pair-model mesh dynamics (eq. 18 with F(delta, phi) of a PairTable).
+
+The mesh force of the pair model (see gear_twin.model.pairs) is
+
+    F = sum_{j drive} k_j (delta - r_j) + sum_{j back} k_j (delta + b + r_j) + c x'
+
+with delta = x - e(phi) (STE), the drive set the pairs with delta > r_j, the back set those
+with -delta - b > r_j (b the total backlash; with b = 0 the back flank touches as soon as
+delta < -r_j), and the damping c x' acting while any pair touches. Inside a piece (one phase
+cell of the table, a fixed set of touching pairs) this is K x - K e - R(t) + c x' with
+K = sum k_j constant and R linear in time (r_j linear in phase, phase linear in time inside a
+step): the same equation as the single-stiffness kernel (dynamics.py) with one more force
+ramp, solved in closed form. Pieces end at the table's cell boundaries (times from the
+phase) and where a pair's gap (delta - r_j, or -delta - b - r_j on the back flank) changes sign,
+located by a scan of the 5 Lobatto nodes of the piece (and of each gap's extremum between
+nodes, as in dynamics.py, so a grazing pair is not stepped over) and a safeguarded Newton
+iteration on the closed-form solution. After an event every pair is classified again by the
+sign of its gap at the event.
+
+Body modes: q_i'' + 2 zeta_i w_i q_i' + w_i^2 q_i = sum_j P_ij(phi) F_j(t), with F_j the force
+of pair j (its spring force plus the share k_j / K of the damping force) and P_ij the modal
+participation of a unit force at pair j's contact position, linear in phase inside a cell (the
+model refines the table's cells until it is, see dynamics.pair_participation). The modal force
+is smooth inside a piece, so the exponential quadrature of dynamics.py (degree 4 on the Lobatto
+nodes against e^{lambda (h - s)}) applies unchanged, without kinks.
+"""
+
+import math
+
+import numba
+
+FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': NaNs propagate
+NN = 5                        # Lobatto nodes per piece (compile-time constant)
+GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
+TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
+MAX_EVENTS = 64               # contact events per step before the step is forced through
+N_CACHE = 8                   # cached node exponentials of full steps, by contact stiffness
+
+_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
+_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
+
+
+@_inline
+def _expm(k, c, m, s):
+    """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
+    a = -0.5 * c / m
+    b2 = k / m - a * a
+    if b2 > 0.0:
+        b = math.sqrt(b2)
+        cs = math.cos(b * s)
+        sn = math.sin(b * s) / b
+    elif b2 < 0.0:
+        g = math.sqrt(-b2)
+        cs = math.cosh(g * s)
+        sn = math.sinh(g * s) / g
+    else:
+        cs = 1.0
+        sn = s
+    ea = math.exp(a * s)
+    return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+
+
+@_inline
+def _ste(ste_a, ste_psi, pa, fbar, s, deriv):
+    """STE e (deriv False) or de/dt (deriv True) at offset s of a piece starting at phase pa."""
+    total = 0.0
+    for h in range(ste_a.size):
+        w = 2.0 * math.pi * (h + 1)
+        arg = w * (pa + fbar * s) + ste_psi[h]
+        if deriv:
+            total += ste_a[h] * w * fbar * math.cos(arg)
+        else:
+            total += ste_a[h] * math.sin(arg)
+    return total
+
+
+@_inline
+def _state(s, free, k, c, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
+    """Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included)."""
+    if free:
+        return (x0 + v0 * s + (0.5 * fa * s * s + ga * s * s * s / 6.0) / m,
+                v0 + (fa * s + 0.5 * ga * s * s) / m)
+    e11, e12, e21, e22 = _expm(k, c, m, s)
+    xj = e11 * hx + e12 * hv + px0 + pxs * s
+    vj = e21 * hx + e22 * hv + pxs
+    for hh in range(omh.size):
+        cs = math.cos(omh[hh] * s)
+        sn = math.sin(omh[hh] * s)
+        xj += xh_re[hh] * sn + xh_im[hh] * cs
+        vj += omh[hh] * (xh_re[hh] * cs - xh_im[hh] * sn)
+    return xj, vj
+
+
+@_inline
+def _gap(side, delta, rate, ra, rb, s, backlash, f, cs, r0s, r1s):
+    """
+    Gap of a pair (sign: > 0 touching) on the drive (side 1) or back (side -1) flank, and rate.
+
+    delta - r~ with the effective separation r~ = f r - c_s R of the touching set (f = 1 + c_s K,
+    R = r0s + r1s s the set's force offset): the sign of delta_p - r with the pair deflection
+    delta_p = (delta + c_s R) / f behind the series compliance c_s.
+    """
+    if side == 1:
+        return (delta - f * (ra + rb * s) + cs * (r0s + r1s * s), rate - f * rb + cs * r1s)
+    return (-delta - f * (backlash + ra + rb * s) - cs * (r0s + r1s * s),
+            -rate - f * rb - cs * r1s)
+
+
+@_inline
+def _sums(act, kk, ra, rb, backlash):
+    """Stiffness K and force offset R = r0s + r1s s (raw, before c_s) of the touching set."""
+    kc = 0.0
+    r0s = 0.0
+    r1s = 0.0
+    for j in range(act.size):
+        if act[j] == 1:
+            kc += kk[j]
+            r0s += kk[j] * ra[j]
+            r1s += kk[j] * rb[j]
+        elif act[j] == -1:
+            kc += kk[j]
+            r0s -= kk[j] * (backlash + ra[j])
+            r1s -= kk[j] * rb[j]
+    return kc, r0s, r1s
+
+
+@_inline
+def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
+    """
+    Set every pair's state from the sign of its gaps at offset s (iterated to a fixed point).
+
+    A gap within tol (0: exactly zero) keeps the pair's state; pair `keep` (>= 0) is not
+    changed (the pair of a located event).
+    """
+    for it in range(act.size + 1):
+        kc, r0s, r1s = _sums(act, kk, ra, rb, backlash)
+        f = 1.0 + cs * kc
+        changed = False
+        for j in range(act.size):
+            if ra[j] == math.inf or j == keep:
+                continue
+            gd, _ = _gap(1, delta, 0.0, ra[j], rb[j], s, backlash, f, cs, r0s, r1s)
+            gb, _ = _gap(-1, delta, 0.0, ra[j], rb[j], s, backlash, f, cs, r0s, r1s)
+            new = act[j]
+            if gd > tol:
+                new = 1
+            elif gb > tol:
+                new = -1
+            elif (act[j] == 1 and gd < -tol) or (act[j] == -1 and gb < -tol):
+                new = 0
+            if new != act[j]:
+                act[j] = new
+                changed = True
+        if not changed:
+            break
+
+
+@_jit
+def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, ste_a, ste_psi,
+                lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes, cmat, ifact,
+                st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
+                xs, vs, svals, ra, rb, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
+                ecache, ckey):
+    """
+    Advance the pair model over a block (see the module docstring; arrays updated in place).
+
+    cph (P + 1,) cell starts + 1.0; kt, r0t, rst, okt (C, J, P): stiffness, separation at the
+    cell start, its slope per unit phase, 1 where the pair can touch; p0t, pst (J, P, N):
+    participation at the cell start and its slope per unit phase. st: time, phase, x, x', last
+    torque, last speed, contact flag, mesh cycle; act (J,) int8 pair states (1 drive, 0 open,
+    -1 back flank). out (8, n): t, phase, mesh frequency, x, x', force, contact stiffness,
+    mesh cycle; pair_out (n, J) pair forces (N).
+    """
+    n_steps = torque.size
+    n_cells = cph.size - 1
+    n_cyc = kt.shape[0]
+    nj = kt.shape[1]
+    nn = NN
+    nm = lam_re.size
+    nh = ste_a.size
+    gap_tol = 1e-18
+    lam_abs_max = 0.0
+    for i in range(nm):
+        lam_abs_max = max(lam_abs_max, math.hypot(lam_re[i], lam_im[i]))
+    n_cached = 0
+    for i in range(ckey.size):
+        if ckey[i] > 0.0:
+            n_cached += 1
+
+    t = st[0]
+    phi0 = st[1]
+    x = st[2]
+    v = st[3]
+    f_prev = st[4] * rb1inv
+    fz_prev = st[5] * z1_2pi
+    cycle = st[7]
+
+    for step in range(n_steps):
+        f_cur = torque[step] * rb1inv
+        fz_cur = speed[step] * z1_2pi
+        fbar = 0.5 * (fz_prev + fz_cur)
+        g1 = (f_cur - f_prev) / dt
+        # Cell of the step start.
+        lo_ = 0
+        hi_ = n_cells
+        while hi_ - lo_ > 1:
+            mid = (lo_ + hi_) // 2
+            if cph[mid] <= phi0:
+                lo_ = mid
+            else:
+                hi_ = mid
+        lev = lo_
+        base = 0.0
+        tau = 0.0
+        n_events = 0
+        classify = True          # classify the pairs from their gaps (tolerant) at the start
+        while tau < dt:
+            tau_bp = 1e300
+            if fbar > 0.0:
+                tau_bp = (base + cph[lev + 1] - phi0) / fbar
+            at_bp = tau_bp < dt
+            if at_bp and tau_bp <= tau:
+                lev += 1
+                if lev == n_cells:
+                    lev = 0
+                    base += 1.0
+                classify = True
+                continue
+            h = tau_bp - tau if at_bp else dt - tau
+            pa = phi0 + fbar * tau
+            fa = f_prev + g1 * tau
+            cc = int(cycle + base) % n_cyc
+            w0 = pa - base - cph[lev]           # phase since the cell start
+            e_a = 0.0
+            if nh > 0:
+                e_a = _ste(ste_a, ste_psi, pa, fbar, 0.0, False)
+            d_a = x - e_a
+            for j in range(nj):
+                kk[j] = kt[cc, j, lev]
+                if okt[cc, j, lev] and kk[j] > 0.0:
+                    ra[j] = r0t[cc, j, lev] + rst[cc, j, lev] * w0
+                    rb[j] = rst[cc, j, lev] * fbar
+                else:
+                    ra[j] = math.inf
+                    rb[j] = 0.0
+                    act[j] = 0
+            if classify:
+                _classify(act, kk, ra, rb, backlash, cs, d_a, 0.0, gap_tol, -1)
+                classify = False
+            # Contact stiffness and force ramp of the touching set; behind the series
+            # compliance: F = (K delta - R) / f, f = 1 + c_s K.
+            kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
+            fser = 1.0 + cs * kraw
+            kc = kraw / fser
+            free = not kc > 0.0
+            ca = 0.0 if free else c
+            hx = 0.0
+            hv = 0.0
+            px0 = 0.0
+            pxs = 0.0
+            if not free:
+                # Particular solution of K x + c x' + m x'' = fa + r0s + (g1 + r1s) s + K e.
+                gs = g1 + r1s / fser
+                pxs = gs / kc
+                px0 = (fa + r0s / fser) / kc - c * gs / (kc * kc)
+                sx0 = px0
+                sv0 = pxs
+                for hh in range(nh):
+                    om = 2.0 * math.pi * (hh + 1) * fbar
+                    arg = 2.0 * math.pi * (hh + 1) * pa + ste_psi[hh]
+                    amp = ste_a[hh] * complex(math.cos(arg), math.sin(arg))
+                    xc = kc * amp / complex(kc - m * om * om, c * om)
+                    xh_re[hh] = xc.real
+                    xh_im[hh] = xc.imag
+                    omh[hh] = om
+                    sx0 += xc.imag
+                    sv0 += om * xc.real
+                hx = x - sx0
+                hv = v - sv0
+                if abs(hx) < TINY:
+                    hx = 0.0
+                if abs(hv) < TINY:
+                    hv = 0.0
+            nh_use = 0 if free else nh
+            full = (tau == 0.0) and (not at_bp)
+            slot = -1
+            ev_side = 0
+            for attempt in range(2):
+                xs[0] = x
+                vs[0] = v
+                svals[0] = 0.0
+                ci = -1
+                if full and not free and nh_use == 0:
+                    for i in range(n_cached):
+                        if ckey[i] == kc:
+                            ci = i
+                            break
+                    if ci < 0 and n_cached < ckey.size:
+                        ci = n_cached
+                        ckey[ci] = kc
+                        n_cached += 1
+                        for jn in range(1, nn):
+                            e11, e12, e21, e22 = _expm(kc, c, m, nodes[jn] * dt)
+                            ecache[ci, jn, 0] = e11
+                            ecache[ci, jn, 1] = e12
+                            ecache[ci, jn, 2] = e21
+                            ecache[ci, jn, 3] = e22
+                for jn in range(1, nn):
+                    s = nodes[jn] * h
+                    svals[jn] = s
+                    if ci >= 0:
+                        xs[jn] = (ecache[ci, jn, 0] * hx + ecache[ci, jn, 1] * hv + px0
+                                  + pxs * s)
+                        vs[jn] = ecache[ci, jn, 2] * hx + ecache[ci, jn, 3] * hv + pxs
+                    else:
+                        xs[jn], vs[jn] = _state(s, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
+                                                omh[:nh_use])
+                if attempt == 1 or n_events >= MAX_EVENTS:
+                    break
+                # Scan the node intervals in order for a pair whose gap changes sign (at a
+                # node or, grazing, at an extremum between two nodes).
+                best = 1e300
+                for jn in range(1, nn):
+                    s_lo = svals[jn - 1]
+                    s_hi = svals[jn]
+                    dl = xs[jn - 1]
+                    vl = vs[jn - 1]
+                    dh = xs[jn]
+                    vh = vs[jn]
+                    if nh > 0:
+                        dl -= _ste(ste_a, ste_psi, pa, fbar, s_lo, False)
+                        vl -= _ste(ste_a, ste_psi, pa, fbar, s_lo, True)
+                        dh -= _ste(ste_a, ste_psi, pa, fbar, s_hi, False)
+                        vh -= _ste(ste_a, ste_psi, pa, fbar, s_hi, True)
+                    for j in range(nj):
+                        if ra[j] == math.inf:
+                            continue
+                        for side in (1, -1):
+                            if act[j] == -side:
+                                continue
+                            # Gap on this side: > 0 touching. Current: touching iff act == side.
+                            inside = act[j] == side
+                            ga_, gra = _gap(side, dl, vl, ra[j], rb[j], s_lo, backlash,
+                                            fser, cs, r0s, r1s)
+                            gb_, grb = _gap(side, dh, vh, ra[j], rb[j], s_hi, backlash,
+                                            fser, cs, r0s, r1s)
+                            crossed = (gb_ < 0.0) if inside else (gb_ > 0.0)
+                            e_lo = s_lo
+                            e_hi = s_hi
+                            if not crossed:
+                                # Grazing: an extremum of the gap towards 0 between the nodes.
+                                towards = (gra < 0.0 < grb) if inside else (gra > 0.0 > grb)
+                                if not towards:
+                                    continue
+                                ds_ = s_hi - s_lo
+                                m0 = gra * ds_
+                                m1 = grb * ds_
+                                qa = 6.0 * ga_ + 3.0 * m0 - 6.0 * gb_ + 3.0 * m1
+                                qb = -6.0 * ga_ - 4.0 * m0 + 6.0 * gb_ - 2.0 * m1
+                                qc = m0
+                                tt = 0.5
+                                if abs(qa) > 1e-300:
+                                    disc = max(qb * qb - 4.0 * qa * qc, 0.0)
+                                    q1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
+                                    q2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
+                                    tt = q1 if 0.0 <= q1 <= 1.0 else q2
+                                elif qb != 0.0:
+                                    tt = -qc / qb
+                                tt = min(max(tt, 0.0), 1.0)
+                                ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * ga_
+                                       + (tt ** 3 - 2 * tt ** 2 + tt) * m0
+                                       + (-2 * tt ** 3 + 3 * tt ** 2) * gb_
+                                       + (tt ** 3 - tt ** 2) * m1)
+                                if (ext > GRAZE) if inside else (ext < -GRAZE):
+                                    continue
+                                # Refine the extremum by bisection on the gap rate.
+                                a_lo = s_lo
+                                a_hi = s_hi
+                                for it in range(60):
+                                    sm = 0.5 * (a_lo + a_hi)
+                                    xm, vm = _state(sm, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                                                    px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
+                                                    omh[:nh_use])
+                                    if nh > 0:
+                                        xm -= _ste(ste_a, ste_psi, pa, fbar, sm, False)
+                                        vm -= _ste(ste_a, ste_psi, pa, fbar, sm, True)
+                                    gm, grm = _gap(side, xm, vm, ra[j], rb[j], sm, backlash,
+                                                   fser, cs, r0s, r1s)
+                                    if (grm < 0.0) == inside:
+                                        a_lo = sm
+                                    else:
+                                        a_hi = sm
+                                    if a_hi - a_lo <= 1e-15 * dt:
+                                        break
+                                xm, vm = _state(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
+                                                omh[:nh_use])
+                                if nh > 0:
+                                    xm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, False)
+                                    vm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, True)
+                                gm, grm = _gap(side, xm, vm, ra[j], rb[j], a_lo, backlash,
+                                               fser, cs, r0s, r1s)
+                                if (gm >= 0.0) if inside else (gm <= 0.0):
+                                    continue
+                                e_hi = a_lo
+                            # Root of the gap in (e_lo, e_hi]: safeguarded Newton, far side.
+                            lo = e_lo
+                            hi = e_hi
+                            sx = 0.5 * (lo + hi)
+                            root = hi
+                            sg = 1.0 if inside else -1.0
+                            for it in range(100):
+                                xm, vm = _state(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                                pxs, xh_re[:nh_use], xh_im[:nh_use],
+                                                omh[:nh_use])
+                                if nh > 0:
+                                    xm -= _ste(ste_a, ste_psi, pa, fbar, sx, False)
+                                    vm -= _ste(ste_a, ste_psi, pa, fbar, sx, True)
+                                gm, grm = _gap(side, xm, vm, ra[j], rb[j], sx, backlash,
+                                               fser, cs, r0s, r1s)
+                                g = sg * gm
+                                gd = sg * grm
+                                if g > 0.0:
+                                    lo = sx
+                                else:
+                                    hi = sx
+                                sn_ = sx - g / gd if gd != 0.0 else 0.5 * (lo + hi)
+                                if not (lo < sn_ < hi):
+                                    sn_ = 0.5 * (lo + hi)
+                                if abs(sn_ - sx) <= 1e-14 * dt or hi - lo <= 1e-14 * dt:
+                                    root = sn_ if lo < sn_ < hi else hi
+                                    break
+                                sx = sn_
+                                root = hi
+                            # The event time must be past the crossing (the gap on the far
+                            # side), so that the pair's new state holds after it.
+                            for it in range(8):
+                                if root >= hi:
+                                    root = hi
+                                    break
+                                xm, vm = _state(root, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
+                                                omh[:nh_use])
+                                if nh > 0:
+                                    xm -= _ste(ste_a, ste_psi, pa, fbar, root, False)
+                                gm, grm = _gap(side, xm, 0.0, ra[j], rb[j], root, backlash,
+                                               fser, cs, r0s, r1s)
+                                if sg * gm < 0.0:
+                                    break
+                                root = root + 1e-15 * dt * (4 ** it)
+                            if root < best:
+                                best = root
+                                slot = j
+                                ev_side = side
+                    if slot >= 0:
+                        break
+                if slot < 0:
+                    break
+                h = best
+                at_bp = False
+                full = False
+            # Mesh force of each pair at the nodes, and the modal oscillators over the piece.
+            if nm > 0:
+                for jn in range(nn):
+                    s = svals[jn]
+                    dj = xs[jn]
+                    if nh > 0:
+                        dj -= _ste(ste_a, ste_psi, pa, fbar, s, False)
+                    damp_share = c * vs[jn] / kraw if not free else 0.0
+                    # Pair deflection behind the series compliance.
+                    dj = (dj + cs * (r0s + r1s * s)) / fser
+                    wph = w0 + fbar * s
+                    uj = uu[jn]
+                    for i in range(nm):
+                        uj[i] = 0.0
+                    for j in range(nj):
+                        if act[j] == 0:
+                            continue
+                        if act[j] == 1:
+                            fj = kk[j] * (dj - ra[j] - rb[j] * s + damp_share)
+                        else:
+                            fj = kk[j] * (dj + backlash + ra[j] + rb[j] * s + damp_share)
+                        p0 = p0t[j, lev]
+                        ps = pst[j, lev]
+                        for i in range(nm):
+                            uj[i] += fj * (p0[i] + ps[i] * wph)
+                if full:
+                    for i in range(nm):
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        for jn in range(NN):
+                            ar += wr[jn, i] * uu[jn, i]
+                            ai += wi[jn, i] * uu[jn, i]
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                else:
+                    for mm in range(NN):
+                        for i in range(nm):
+                            acc_b = 0.0
+                            for jn in range(NN):
+                                acc_b += cmat[jn, mm] * uu[jn, i]
+                            bm[mm, i] = acc_b * h
+                    for i in range(nm):
+                        zr[i] = lam_re[i] * h
+                        zi[i] = lam_im[i] * h
+                    zmax = lam_abs_max * h
+                    if zmax <= 1.5:
+                        n_terms = 1
+                        bound = 1.0
+                        while bound > 1e-17 and n_terms < 60:
+                            bound *= zmax / (nn + n_terms)
+                            n_terms += 1
+                        for i in range(nm):
+                            pr[nn, i] = ifact[nn]
+                            pi[nn, i] = 0.0
+                            pr[0, i] = ifact[nn]
+                            pi[0, i] = 0.0
+                        for q in range(1, n_terms):
+                            rr = 1.0 / (nn + q)
+                            for i in range(nm):
+                                a = (pr[0, i] * zr[i] - pi[0, i] * zi[i]) * rr
+                                pi[0, i] = (pr[0, i] * zi[i] + pi[0, i] * zr[i]) * rr
+                                pr[0, i] = a
+                                pr[nn, i] += a
+                                pi[nn, i] += pi[0, i]
+                        for jn in range(nn - 1, -1, -1):
+                            for i in range(nm):
+                                pr[jn, i] = zr[i] * pr[jn + 1, i] - zi[i] * pi[jn + 1, i] \
+                                    + ifact[jn]
+                                pi[jn, i] = zr[i] * pi[jn + 1, i] + zi[i] * pr[jn + 1, i]
+                    else:
+                        for i in range(nm):
+                            ez = math.exp(zr[i])
+                            pr[0, i] = ez * math.cos(zi[i])
+                            pi[0, i] = ez * math.sin(zi[i])
+                            den = zr[i] * zr[i] + zi[i] * zi[i]
+                            for jn in range(nn):
+                                ar = pr[jn, i] - ifact[jn]
+                                ai = pi[jn, i]
+                                pr[jn + 1, i] = (ar * zr[i] + ai * zi[i]) / den
+                                pi[jn + 1, i] = (ai * zr[i] - ar * zi[i]) / den
+                    for i in range(nm):
+                        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
+                        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
+                        er[i] = a
+                    for i in range(nm):
+                        ar = er[i]
+                        ai = ei[i]
+                        for mm in range(NN):
+                            ar += pr[mm + 1, i] * bm[mm, i]
+                            ai += pi[mm + 1, i] * bm[mm, i]
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+            x = xs[nn - 1]
+            v = vs[nn - 1]
+            if slot >= 0:
+                # Contact event: every pair classified again by the sign of its gap here.
+                tau = tau + h
+                n_events += 1
+                de = x
+                if nh > 0:
+                    de -= _ste(ste_a, ste_psi, pa, fbar, h, False)
+                leaving = act[slot] == ev_side
+                act[slot] = 0 if leaving else ev_side
+                _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+                if leaving:
+                    # A pair leaving one flank may touch the other at once (zero backlash).
+                    kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
+                    gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], h, backlash,
+                                 1.0 + cs * kraw, cs, r0s, r1s)
+                    if gb > 0.0:
+                        act[slot] = -ev_side
+                        _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+            elif at_bp:
+                tau = tau_bp
+                lev += 1
+                if lev == n_cells:
+                    lev = 0
+                    base += 1.0
+                classify = True
+            else:
+                tau = dt
+        # Outputs at the sample (end of the step).
+        t = t + dt
+        phi_end = phi0 + fbar * dt
+        wraps = math.floor(phi_end)
+        phi1 = phi_end - wraps
+        cycle_out = cycle + wraps
+        # The pair set at the sample: the table cell of phi1 (a step ending exactly on a
+        # boundary has not crossed it inside the loop).
+        lo_ = 0
+        hi_ = n_cells
+        while hi_ - lo_ > 1:
+            mid = (lo_ + hi_) // 2
+            if cph[mid] <= phi1:
+                lo_ = mid
+            else:
+                hi_ = mid
+        cl = lo_
+        cc = int(cycle_out) % n_cyc
+        d1 = x
+        if nh > 0:
+            d1 -= _ste(ste_a, ste_psi, phi1, 0.0, 0.0, False)
+        kraw = 0.0
+        r0s = 0.0
+        for j in range(nj):
+            if act[j] != 0 and okt[cc, j, cl]:
+                kj = kt[cc, j, cl]
+                rj = r0t[cc, j, cl] + rst[cc, j, cl] * (phi1 - cph[cl])
+                kraw += kj
+                r0s += kj * rj if act[j] == 1 else -kj * (backlash + rj)
+        fser = 1.0 + cs * kraw
+        kc = kraw / fser
+        dp = (d1 + cs * r0s) / fser
+        share = c * v / kraw if kraw > 0.0 else 0.0
+        fdyn = 0.0
+        flag = 0
+        for j in range(nj):
+            fj = 0.0
+            if act[j] != 0 and okt[cc, j, cl]:
+                rj = r0t[cc, j, cl] + rst[cc, j, cl] * (phi1 - cph[cl])
+                if act[j] == 1:
+                    fj = kt[cc, j, cl] * (dp - rj + share)
+                    flag = 1
+                else:
+                    fj = kt[cc, j, cl] * (dp + backlash + rj + share)
+                    if flag == 0:
+                        flag = -1
+            pair_out[step, j] = fj
+            fdyn += fj
+        out[0, step] = t
+        out[1, step] = phi1
+        out[2, step] = fz_cur
+        out[3, step] = x
+        out[4, step] = v
+        out[5, step] = fdyn
+        out[6, step] = kc
+        out[7, step] = cycle_out
+        contact_out[step] = flag
+        for i in range(nm):
+            modal_q[step, i] = ei[i] / omega_d[i]
+        phi0 = phi1
+        cycle = cycle_out
+        f_prev = f_cur
+        fz_prev = fz_cur
+    st[0] = t
+    st[1] = phi0
+    st[2] = x
+    st[3] = v
+    st[4] = torque[n_steps - 1]
+    st[5] = speed[n_steps - 1]
+    flag = 0
+    for j in range(nj):
+        if act[j] == 1:
+            flag = 1
+        elif act[j] == -1 and flag == 0:
+            flag = -1
+    st[6] = flag
+    st[7] = cycle
