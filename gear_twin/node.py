@@ -794,8 +794,12 @@ class TwinNode(Node):
         warnings = tuple(getattr(self._core, 'active_warnings', None) or new_warnings or ())
         if warnings != self._last_warnings:
             # The texts carry live numbers (rpm, %): republish a changed text at most once a
-            # second, a new or cleared condition at once.
-            keys = tuple(_NUMBER.sub('#', w) for w in warnings)
+            # second, a new or cleared condition at once. A condition is the core's key (mode
+            # and harmonic, contact loss, damage): the texts without their numbers cannot tell
+            # harmonic 1 from harmonic 2 of the same mode, which hid that change for up to 1 s
+            # (for ever when the inputs stopped).
+            if keys is None:
+                keys = tuple(_NUMBER.sub('#', w) for w in warnings)
             if keys != self._last_keys or res.stamp_end - self._last_resonance_ns >= 1e9:
                 self._publish_resonance(warnings, res.stamp_end, keys != self._last_keys)
                 self._last_keys = keys

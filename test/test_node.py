@@ -608,9 +608,6 @@ def test_rerun_recording_matches_the_published_force(ros, tmp_path, gearset):
     assert abs(v.mean() / (torque.mean() / rb1(gearset)) - 1.0) < 0.1
 
 
-@pytest.mark.xfail(strict=False, reason='intermittent: about 1 run in 3 times out at 30 s with'
-                   ' the ltca default (the driver now waits for matched subscriptions; the'
-                   ' cause is not found yet): the assertions run in full whenever it passes')
 def test_resonance_topic_reports_the_mesh_mode_and_clears(ros, gearset):
     from diagnostic_msgs.msg import DiagnosticStatus
     from gear_twin.resonance import mesh_mode_frequency
