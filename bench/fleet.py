@@ -32,7 +32,7 @@ import time
 from gear_twin.bag import fleet
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.ros.drive import drive_cycle
+from gear_twin.twin.drive_cycle import drive_cycle
 import numpy as np
 
 T0 = 1_765_000_000_000_000_000

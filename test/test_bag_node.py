@@ -149,7 +149,7 @@ def warm_kernels():
     input, which takes 10-30 s on a fresh clone (or after an edit of the core) under load.
     Same gear set, no basis, same block length and input values as the node below.
     """
-    from gear_twin.ros.node import make_core
+    from gear_twin.twin.factory import make_core
     from gear_twin.model.params import load_gearset
     from gear_twin.model.resources import default_gearset_path
     gearset = load_gearset(default_gearset_path())

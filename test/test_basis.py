@@ -4,8 +4,9 @@ from dataclasses import replace
 import json
 import math
 
+from gear_twin.cli.precompute import main
 from gear_twin.fe import basis as gb
-from gear_twin.fe.precompute import build_basis, main
+from gear_twin.fe.precompute import build_basis
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import config_path

@@ -10,10 +10,11 @@ issue's tolerances: frequencies 0.01 %, MAC 0.999, participation and stresses 0.
 
 import json
 
+from gear_twin.cli.precompute import main
 from gear_twin.fe import assembly, cyclic
 from gear_twin.fe import basis as gb
 from gear_twin.fe.cyclic_precompute import build_cyclic_basis
-from gear_twin.fe.precompute import build_basis, main
+from gear_twin.fe.precompute import build_basis
 from gear_twin.fe.sector import pair_ring_mesh, rotate_points
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.params import load_gearset

@@ -168,7 +168,7 @@ def test_band_times_and_gaps_against_closed_forms(tmp_path, gearset):
     assert row['gap_seconds'] == row['gap_max_seconds'] == pytest.approx(0.8, abs=1e-12)
     assert row['t_start'] == stamps[0] and row['t_end'] == stamps[-1]
     # resonance bands: the ramp is linear in time on the twin's grid (same origin as stamps)
-    from gear_twin.ros.node import make_core
+    from gear_twin.twin.factory import make_core
     res = make_core(gearset).resonance
     f_mesh = res.modes[0].frequency
     rate = gearset.model.internal_rate

@@ -199,7 +199,7 @@ def test_rate_gearset_rejects_bad_operating_point(gearset):
 
 
 def test_rate_cli_prints_table_and_json(tmp_path, capsys, rating):
-    from gear_twin.twin.rate import main
+    from gear_twin.cli.rate import main
     out_json = tmp_path / 'rate.json'
     n_e1 = rating.dynamic.resonance_speed * 30.0 / math.pi
     # The sweep below checks the twin's mesh resonance against ISO's n_E1, which both take from

@@ -16,8 +16,9 @@ from diagnostic_msgs.msg import DiagnosticArray
 from gear_twin.bag.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.ros.node import (FLAGS, make_core, PARAMETERS, QUANTITIES, StartupError, STATS,
-                                TwinExecutor, TwinNode, window_values)
+from gear_twin.ros.node import (FLAGS, PARAMETERS, QUANTITIES, StartupError, STATS, TwinExecutor,
+                                TwinNode, window_values)
+from gear_twin.twin.factory import make_core
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest

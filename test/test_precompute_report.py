@@ -11,7 +11,8 @@ times the density.
 import json
 import math
 
-from gear_twin.fe.precompute import is_paper_gearset, main, mode_table
+from gear_twin.cli.precompute import main
+from gear_twin.fe.precompute import is_paper_gearset, mode_table
 from gear_twin.model import profile as prof
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path

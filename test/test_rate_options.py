@@ -9,11 +9,11 @@ and C_a enters K_v method B only through B_k = |1 - c' C_a / (K_A F_t / b)|.
 import json
 import math
 
+from gear_twin.cli.rate import main
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.iso6336 import rate_gearset
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.twin.rate import main
 import pytest
 
 

@@ -13,6 +13,7 @@ import time
 from builtin_interfaces.msg import Time
 from gear_twin import bag
 from gear_twin.bag import replay
+from gear_twin.cli import replay as replay_cli
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
 from gear_twin.ros.node import QUANTITIES, STATS, window_values
@@ -207,8 +208,8 @@ def test_cli_on_a_truncated_recording(tmp_path, capsys, gearset):
     data = f.read_bytes()
     f.write_bytes(data[:int(len(data) * 0.6)])     # killed recorder: 60 % of the file
     (tmp_path / 'rec' / 'metadata.yaml').unlink()
-    code = replay.main(['gear_twin_replay', str(tmp_path / 'rec'), '--out',
-                        str(tmp_path / 'out'), '--no-progress', '--output-rate', '500'])
+    code = replay_cli.main(['gear_twin_replay', str(tmp_path / 'rec'), '--out',
+                            str(tmp_path / 'out'), '--no-progress', '--output-rate', '500'])
     text = capsys.readouterr().out
     assert code == replay.PARTIAL_EXIT
     assert 'recovered' in text and 'incomplete file' in text
@@ -217,10 +218,10 @@ def test_cli_on_a_truncated_recording(tmp_path, capsys, gearset):
     assert not s.read_complete
     assert 0.08 < s.twin_seconds < 0.16             # about 60 % of 0.2 s
     assert 'output bag' in text and 'peak force' in text and 'K_v max' in text
-    assert replay.main(['gear_twin_replay', str(tmp_path / 'missing')]) == 1
+    assert replay_cli.main(['gear_twin_replay', str(tmp_path / 'missing')]) == 1
     assert 'gear_twin_replay:' in capsys.readouterr().err
-    assert replay.main(['gear_twin_replay', str(tmp_path / 'rec'), '--out',
-                        str(tmp_path / 'out')]) == 1          # never overwrites a bag
+    assert replay_cli.main(['gear_twin_replay', str(tmp_path / 'rec'), '--out',
+                            str(tmp_path / 'out')]) == 1          # never overwrites a bag
     assert 'not empty' in capsys.readouterr().err
 
 

@@ -12,6 +12,7 @@ import math
 
 from gear_twin import bag
 from gear_twin.bag import replay
+from gear_twin.cli import replay as replay_cli
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resonance import mesh_mode_frequency
 from gear_twin.model.resources import default_gearset_path
@@ -67,7 +68,7 @@ def test_complete_bag_says_what_is_counted(tmp_path, gearset, capsys):
     # one rule for life remaining: the window column's cap (no damage in 0.2 s)
     assert s.life_remaining_pinion == LIFE_CLAMP
     assert '>= 1e+15 s (capped' in text
-    assert replay.main(['gear_twin_replay', str(directory), '--no-progress']) == 0
+    assert replay_cli.main(['gear_twin_replay', str(directory), '--no-progress']) == 0
 
 
 def test_truncated_bag_is_a_visible_partial_input(tmp_path, gearset, capsys):
@@ -81,7 +82,7 @@ def test_truncated_bag_is_a_visible_partial_input(tmp_path, gearset, capsys):
     assert 0.3 * listed < s.input_messages < 0.7 * listed
     assert s.input_messages == sum(s.input_counts.values())
     pct = 100.0 * s.input_messages / listed
-    code = replay.main(['gear_twin_replay', str(directory), '--no-progress'])
+    code = replay_cli.main(['gear_twin_replay', str(directory), '--no-progress'])
     out = capsys.readouterr().out
     assert code == replay.PARTIAL_EXIT == 3
     line = next(x for x in out.splitlines() if x.startswith('WARNING'))
@@ -94,7 +95,7 @@ def test_truncated_bag_is_a_visible_partial_input(tmp_path, gearset, capsys):
 def test_unreadable_file_names_the_cause(tmp_path, capsys, content):
     f = tmp_path / 'x.mcap'
     f.write_bytes(content)
-    assert replay.main(['gear_twin_replay', str(f), '--no-progress']) == 1
+    assert replay_cli.main(['gear_twin_replay', str(f), '--no-progress']) == 1
     err = capsys.readouterr().err
     assert 'bag topics: none' not in err
     if content == bag.MAGIC:
@@ -108,7 +109,7 @@ def test_malformed_metadata_is_named_and_the_mcap_replayed(tmp_path, gearset, ca
     directory = record(tmp_path / 'meta', samples)
     (directory / 'metadata.yaml').write_text('rosbag2_bagfile_information:\n'
                                              '  version: 9\n  files: [\n')
-    code = replay.main(['gear_twin_replay', str(directory), '--no-progress'])
+    code = replay_cli.main(['gear_twin_replay', str(directory), '--no-progress'])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     out = captured.out

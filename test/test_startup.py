@@ -97,7 +97,7 @@ def test_demo_live_stage_against_an_empty_numba_cache(tmp_path, monkeypatch):
     cached, total = _cache_state(env)
     assert cached == 0 and total == len(kernels.ENTRY_POINTS)      # cold: nothing cached
     gs = load_gearset(default_gearset_path())
-    from gear_twin.ros.drive import drive_cycle
+    from gear_twin.twin.drive_cycle import drive_cycle
     t, torque, speed = drive_cycle(gs, 4.0, 1000.0)
     demo._write_input_bag(tmp_path / 'in_bag', t, torque, speed)
     live_bag, counts = demo.live_stage(tmp_path / 'in_bag', '', str(default_gearset_path()),

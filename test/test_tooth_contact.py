@@ -396,7 +396,7 @@ def test_micro_geometry_does_not_change_the_fe_hash(paper):
 # -- the engineer's tool ----------------------------------------------------------------------
 
 def test_ltca_tool_prints_json_and_png(tmp_path, capsys, paper):
-    from gear_twin.model import ltca as ltca_tool
+    from gear_twin.cli import ltca as ltca_tool
     js, png = tmp_path / 'a.json', tmp_path / 'a.png'
     rc = ltca_tool.main(['--config', str(CONFIG), '--relief-um', '0,2.5,5', '--speeds-rpm',
                          '100', '--json', str(js), '--png', str(png)])

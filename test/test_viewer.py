@@ -517,7 +517,7 @@ def fe_basis(tmp_path_factory):
     A smaller pair than the paper's (19/33 teeth, b = 10 mm, same module and material) keeps the
     mesh small; what is tested is the frame shared by the FE mesh and the viewer.
     """
-    from gear_twin.fe.precompute import main as precompute
+    from gear_twin.cli.precompute import main as precompute
     tmp = tmp_path_factory.mktemp('fe')
     text = default_gearset_path().read_text()
     for old, new in (('n_modes: 20', 'n_modes: 4'), ('  teeth: 38', '  teeth: 19'),
@@ -534,7 +534,7 @@ def fe_basis(tmp_path_factory):
 
 def test_view_cli_on_a_real_basis(tmp_path, fe_basis, capsys):
     from gear_twin.fe.basis import load_basis
-    from gear_twin.viz.view import main
+    from gear_twin.cli.view import main
     config, npz = fe_basis
     out = tmp_path / 'modes.rrd'
     assert main([str(npz), '--out', str(out), '--config', str(config), '--frames', '6']) == 0
@@ -569,7 +569,7 @@ def test_real_basis_hot_spot_lands_on_the_contact_point(tmp_path, fe_basis):
                    's expanded von Mises unit field peaks ~8 mm from A (the full-ring basis of'
                    ' the same gear set passes); cyclic is opt-in until it is fixed')
 def test_cyclic_basis_hot_spot_lands_on_the_contact_point(tmp_path, fe_basis):
-    from gear_twin.fe.precompute import main as precompute
+    from gear_twin.cli.precompute import main as precompute
     config, _ = fe_basis
     npz = tmp_path / 'cyclic.npz'
     assert precompute(['--config', str(config), '--out', str(npz), '--preset', 'coarse',

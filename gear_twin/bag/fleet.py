@@ -358,7 +358,7 @@ def replay_task(job, model):
     (what makes gear_twin_replay exit 1), gives a row with status 'failed' and the error.
     """
     from gear_twin.bag import replay
-    from gear_twin.ros.node import make_core
+    from gear_twin.twin.factory import make_core
     from gear_twin.model.params import config_hash
     wall0, cpu0 = time.perf_counter(), time.process_time()
     model = _resolve_model(model)
@@ -403,7 +403,7 @@ def replay_task(job, model):
 
 def warm_worker(gearset, basis=None):
     """Load the twin's compiled kernels in this process (Client.run before timing a run)."""
-    from gear_twin.ros.node import make_core
+    from gear_twin.twin.factory import make_core
     core = make_core(gearset, basis)
     n = int(round(core.rate / 100.0))
     core.advance(np.full(n, gearset.rating.torque), np.full(n, gearset.rating.speed))
@@ -709,7 +709,7 @@ def run_fleet(client, paths, out, gearset, basis=None, options=None, group_by='p
     """
     Replay every bag of ``paths`` on the Dask ``client``'s cluster into the table ``out``.
 
-    options: replay_bag keyword arguments (gear_twin.bag.replay.replay_options). bags_out: a
+    options: replay_bag keyword arguments (gear_twin.cli.replay.replay_options). bags_out: a
     directory for each bag's output bag (``<name>-<hash12>``), or None. progress: a tqdm bar
     on stderr. log: callable for progress lines (None: silent). Returns a FleetResult; the
     table is written at the end and every checkpoint_seconds while bags complete.
@@ -887,10 +887,10 @@ def example_fleet(directory, gearset, rigs=2, bags_per_rig=2, seconds=60.0, rate
     Write a small example fleet: ``<directory>/rig<k>/<day>/`` bags of the test drive cycle.
 
     Each rig runs the gearbox at its own load (rated x 0.8, 1.0, 1.2, ...), each bag one drive
-    cycle of ``seconds`` (gear_twin.ros.drive.drive_cycle, sampled at ``rate`` Hz) an hour after
-    the previous one. Returns the bag directories.
+    cycle of ``seconds`` (gear_twin.twin.drive_cycle.drive_cycle, sampled at ``rate`` Hz) an hour
+    after the previous one. Returns the bag directories.
     """
-    from gear_twin.ros.drive import drive_cycle
+    from gear_twin.twin.drive_cycle import drive_cycle
     out = []
     for r in range(rigs):
         load = 0.8 + 0.2 * r

@@ -51,7 +51,7 @@ def _step(text):
 def _basis(gearset, config, out_dir, cache_dir, preset):
     """Precompute (or reuse from the cache) the modal basis; return (path, ModalBasis)."""
     from gear_twin.fe.basis import fe_hash, load_basis
-    from gear_twin.fe.precompute import main as precompute
+    from gear_twin.cli.precompute import main as precompute
 
     path = Path(cache_dir) / f'basis_{fe_hash(gearset, preset, 2)}.npz'
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -450,7 +450,7 @@ def _run(args):
     basis_path, basis = _basis(gearset, args.config, out, args.cache_dir, args.preset)
 
     _step(f'2/6 drive cycle: {args.duration:g} s at {args.rate:g} Hz -> input bag')
-    from gear_twin.ros.drive import drive_cycle
+    from gear_twin.twin.drive_cycle import drive_cycle
     t, torque, speed = drive_cycle(gearset, args.duration, args.rate)
     in_bag = out / 'input_bag'
     shutil.rmtree(in_bag, ignore_errors=True)

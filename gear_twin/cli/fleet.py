@@ -11,7 +11,9 @@ import os
 import sys
 
 from gear_twin.bag.fleet import example_fleet, FleetError, run_fleet
-from gear_twin.bag.replay import add_replay_options, load_model, replay_options, ReplayError
+from gear_twin.bag.replay import ReplayError
+from gear_twin.cli.replay import add_replay_options, replay_options
+from gear_twin.twin.factory import load_model
 
 
 def _parser():

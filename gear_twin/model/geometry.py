@@ -14,6 +14,7 @@ carry the load for phi < eps_alpha - 1 and one pair for the rest of the cycle (1
 from dataclasses import dataclass
 import math
 
+from gear_twin.model.errors import ConfigError
 import numpy as np
 
 
@@ -184,8 +185,6 @@ def working_pressure_angle(pinion, wheel, centre_distance=None):
 
 def pair_geometry(gearset):
     """Compute the geometry of the gear set's pair in mesh (rigid supports)."""
-    from gear_twin.model.params import ConfigError
-
     alpha_w, a = working_pressure_angle(gearset.pinion, gearset.wheel, gearset.centre_distance)
     g1 = gear_geometry(gearset.pinion, alpha_w, gearset.material.density)
     g2 = gear_geometry(gearset.wheel, alpha_w, gearset.material.density)

@@ -13,11 +13,9 @@ import math
 from pathlib import Path
 from typing import Optional, Tuple
 
+from gear_twin.model.errors import ConfigError
+from gear_twin.model.geometry import pair_geometry
 import yaml
-
-
-class ConfigError(ValueError):
-    """A parameter outside its allowed range, or a config file that cannot be read."""
 
 
 def _check(name, value, low=None, high=None, low_open=False, high_open=False, unit=None):
@@ -407,7 +405,6 @@ class GearSet:
             a0 = 0.5 * p.module * (p.teeth + w.teeth)
             _check('centre_distance', self.centre_distance, 0.9 * a0, 1.1 * a0)
         # Contact ratio below 1 means the pair cannot transmit motion continuously.
-        from gear_twin.model.geometry import pair_geometry
         g = pair_geometry(self)
         if g.contact_ratio < 1.0:
             raise ConfigError(f'contact ratio = {g.contact_ratio:.4f} (from the teeth, shifts and'
