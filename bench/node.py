@@ -6,7 +6,7 @@ Benchmark of TwinNode: latency, CPU share and how many twins one process keeps r
    to ``mesh_force`` (on the executor's fast path too) run in the same
    process; latency is the receive time of the window ending at stamp s minus the publish
    time of the speed message stamped s (the input that makes the window computable).
-2. Cross-process latency and CPU: the twin runs as ``python -m gear_twin.ros.node`` in a second
+2. Cross-process latency and CPU: the twin runs as ``python -m gear_twin.cli.node`` in a second
    process; the CPU share of one core is that process's user + system time over wall time
    (psutil) during steady 1 kHz input, 50 kHz internal rate, 20 body modes, with this process
    subscribed to its ``mesh_force`` (reliable); the median of --cpu-trials such processes.
@@ -60,7 +60,7 @@ SUBSCRIBE = [False]    # the feeder also takes every twin's mesh_force (--feeder
 def twin_executor(ctx, threads=1):
     """Return the executor the twins run under (--executor, threads for TwinExecutor)."""
     from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.ros.node import TwinExecutor
+    from gear_twin.ros.executor import TwinExecutor
     if EXECUTOR[0] == 'single':
         return SingleThreadedExecutor(context=ctx)
     return TwinExecutor(context=ctx, threads=threads)
@@ -127,7 +127,7 @@ class Probe:
 
     def __init__(self, node, ns, record=True, subscribe=True):
         from geometry_msgs.msg import TwistStamped, WrenchStamped
-        from gear_twin.ros.node import _qos
+        from gear_twin.ros.parameters import _qos
         qos = _qos('sensor_data', 100)
         self.pt = node.create_publisher(WrenchStamped, f'{ns}/torque', qos)
         self.ps = node.create_publisher(TwistStamped, f'{ns}/speed', qos)
@@ -235,7 +235,7 @@ def cross_process(ctx, basis_file, duration, env, block=0.0, subscribe=True):
 
     subscribe False: nothing subscribes to the twin's outputs (no latencies then).
     """
-    cmd = [sys.executable, '-m', 'gear_twin.ros.node', '--ros-args', '-r', '__ns:=/xp', '-p',
+    cmd = [sys.executable, '-m', 'gear_twin.cli.node', '--ros-args', '-r', '__ns:=/xp', '-p',
            f'basis_file:={basis_file}', '-p', f'compute_block:={float(block)!r}',
            '--log-level', 'warn', '--', '--executor', EXECUTOR[0]]
     return _drive_process(ctx, cmd, '/xp', duration, env, subscribe, 'twin process')
@@ -314,7 +314,7 @@ def start_to_output(ctx, basis_file, env, timeout=900.0):
     th = threading.Thread(target=rig, daemon=True)
     th.start()
     time.sleep(0.5)
-    cmd = [sys.executable, '-m', 'gear_twin.ros.node', '--ros-args', '-r', '__ns:=/start', '-p',
+    cmd = [sys.executable, '-m', 'gear_twin.cli.node', '--ros-args', '-r', '__ns:=/start', '-p',
            f'basis_file:={basis_file}', '--log-level', 'warn']
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT)
@@ -349,7 +349,8 @@ def lost_detection(ctx, duration, seed=5):
     import rclpy
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from rclpy.parameter import Parameter
-    from gear_twin.ros.node import _qos, TwinNode
+    from gear_twin.ros.parameters import _qos
+    from gear_twin.ros.node import TwinNode
     from gear_twin.model.params import load_gearset
     from gear_twin.model.resources import default_gearset_path
     rated = load_gearset(default_gearset_path()).rating
@@ -424,7 +425,8 @@ def empty_subscriber(prefix, kind):
     import rclpy
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from rclpy.executors import SingleThreadedExecutor
-    from gear_twin.ros.node import _qos, TwinExecutor
+    from gear_twin.ros.parameters import _qos
+    from gear_twin.ros.executor import TwinExecutor
     rclpy.init()
     node = rclpy.create_node('bench_empty', namespace=prefix)
     qos = _qos('sensor_data', 100)
@@ -555,7 +557,7 @@ def transport_floor(ctx, n, duration, env, trial):
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from std_msgs.msg import Float64MultiArray
     from gear_twin.bag.messages import ArrayEncoder, WrenchEncoder
-    from gear_twin.ros.node import _qos
+    from gear_twin.ros.parameters import _qos
     prefix = f'fl{trial}_'
     b_force = WrenchEncoder('gear_mesh').encode(0, 1.0)
     b_window = ArrayEncoder().encode(np.zeros(ArrayEncoder().length))

@@ -17,9 +17,10 @@ from gear_twin.model.dynamics import build_model, characteristic_roots
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
 from gear_twin.model.settling import decay_rate, settling_steps, settling_time, SETTLING_TOLERANCE
-from gear_twin.ros.node import FLAGS, QUANTITIES, STATS, TwinNode
+from gear_twin.ros.node import TwinNode
 from gear_twin.twin.inputs import InputConfig, InputSync, limits_from_gearset
 from gear_twin.twin.twin import Twin
+from gear_twin.twin.windows import FLAGS, QUANTITIES, STATS
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest

@@ -38,7 +38,7 @@ def test_the_tree_keeps_every_contract():
 
 
 def _copy(tmp_path):
-    """A copy of the package (sources only) and the contracts, importable from tmp_path."""
+    """Copy the package (sources only) and the contracts to tmp_path, importable from there."""
     shutil.copytree(ROOT / 'gear_twin', tmp_path / 'gear_twin',
                     ignore=shutil.ignore_patterns('__pycache__', '*.nbi', '*.nbc'))
     shutil.copy(ROOT / '.importlinter', tmp_path / '.importlinter')

@@ -16,9 +16,11 @@ from diagnostic_msgs.msg import DiagnosticArray
 from gear_twin.bag.messages import ArrayEncoder, decode_stamped_z, WrenchEncoder
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.ros.node import (FLAGS, PARAMETERS, QUANTITIES, StartupError, STATS, TwinExecutor,
-                                TwinNode, window_values)
+from gear_twin.ros.executor import TwinExecutor
+from gear_twin.ros.node import TwinNode
+from gear_twin.ros.parameters import PARAMETERS, StartupError
 from gear_twin.twin.factory import make_core
+from gear_twin.twin.windows import FLAGS, QUANTITIES, STATS, window_values
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest
@@ -561,7 +563,7 @@ def test_startup_errors_name_the_parameter_or_file(ros, tmp_path):
     # The console script exits with status 2 and one line naming the file and the fix.
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
     proc = subprocess.run(
-        [sys.executable, '-m', 'gear_twin.ros.node', '--ros-args', '-p',
+        [sys.executable, '-m', 'gear_twin.cli.node', '--ros-args', '-p',
          f'basis_file:={missing}'], capture_output=True, text=True, timeout=60, env=env,
         cwd=ROOT)
     assert proc.returncode == 2
@@ -685,7 +687,7 @@ def test_console_script_runs_several_twins_in_one_process(ros, gearset):
     import signal
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'gear_twin.ros.node', '--namespaces', '/m_a,/m_b', '--threads', '2',
+        [sys.executable, '-m', 'gear_twin.cli.node', '--namespaces', '/m_a,/m_b', '--threads', '2',
          '--ros-args', '-p', 'input_qos:=reliable', '-p', 'max_future:=0.0', '--log-level',
          'warn'], env=env, cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
@@ -720,7 +722,7 @@ def test_console_script_runs_several_twins_in_one_process(ros, gearset):
 
 
 def test_console_script_help_and_bad_options():
-    run = [sys.executable, '-m', 'gear_twin.ros.node']
+    run = [sys.executable, '-m', 'gear_twin.cli.node']
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN))
     h = subprocess.run(run + ['--help'], capture_output=True, text=True, timeout=60, env=env,
                        cwd=ROOT)

@@ -1,9 +1,7 @@
 """Per-pair stress and per-tooth damage of the pair model (stiffness_model ltca)."""
 
 import dataclasses
-import importlib.util
 import math
-from pathlib import Path
 
 from gear_twin.model.dynamics import advance, DynamicsState
 from gear_twin.model.fatigue import rainflow_cycles, SNCurve
@@ -14,8 +12,7 @@ from gear_twin.twin.twin import Twin
 from gear_twin.twin.windows import window_values
 import numpy as np
 import pytest
-
-BENCH_NODE = Path(__file__).resolve().parents[1] / 'bench' / 'node.py'
+from test_twin_fast import synthetic_basis
 
 
 @pytest.fixture(scope='module')
@@ -25,10 +22,7 @@ def gearset():
 
 @pytest.fixture(scope='module')
 def basis20(gearset):
-    spec = importlib.util.spec_from_file_location('gear_twin_bench_node', BENCH_NODE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.synthetic_basis(gearset, 20)
+    return synthetic_basis(gearset)
 
 
 def slot_positions(twin, phase):

@@ -16,8 +16,8 @@ from gear_twin.bag import replay
 from gear_twin.cli import replay as replay_cli
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.ros.node import QUANTITIES, STATS, window_values
 from gear_twin.twin.inputs import InputConfig, InputSync, limits_from_gearset, REJECT_REASONS
+from gear_twin.twin.windows import QUANTITIES, STATS, window_values
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest

@@ -24,13 +24,17 @@ def gearset():
     return load_gearset(default_gearset_path()).with_model(stiffness_model='square_wave')
 
 
-@pytest.fixture(scope='module')
-def basis20(gearset):
-    """Return the synthetic 20-mode basis of bench/node.py (timing shapes, magnitudes)."""
+def synthetic_basis(gearset, n_modes=20):
+    """Return the synthetic basis of bench/node.py (timing shapes, magnitudes) for a gear set."""
     spec = importlib.util.spec_from_file_location('gear_twin_bench_node', BENCH_NODE)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod.synthetic_basis(gearset, 20)
+    return mod.synthetic_basis(gearset, n_modes)
+
+
+@pytest.fixture(scope='module')
+def basis20(gearset):
+    return synthetic_basis(gearset)
 
 
 def _pair(gs, basis=None, torque=None):

@@ -228,10 +228,10 @@ def read_windows(bag_dir, topic='/window'):
     Read the twin's window messages back from an output bag; return a dict of arrays.
 
     Keys: 't' (s, window end stamps) and '<quantity>' / '<quantity>_peak' / '<quantity>_min' /
-    '<quantity>_mean' for every quantity of gear_twin.ros.node.QUANTITIES (SI units).
+    '<quantity>_mean' for every quantity of gear_twin.twin.windows.QUANTITIES (SI units).
     """
     from gear_twin.bag import read_messages
-    from gear_twin.ros.node import HEADER, QUANTITIES, STATS
+    from gear_twin.twin.windows import HEADER, QUANTITIES, STATS
 
     rows = []
     for _, _, data, _ in read_messages(bag_dir, topics=[topic]):

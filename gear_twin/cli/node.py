@@ -5,7 +5,8 @@ import sys
 
 from gear_twin.model.params import ConfigError, load_gearset
 from gear_twin.ros.executor import TwinExecutor
-from gear_twin.ros.node import StartupError, TwinNode
+from gear_twin.ros.node import TwinNode
+from gear_twin.ros.parameters import StartupError
 from gear_twin.twin.kernels import cache_dir, cache_state, TYPICAL_COLD_S
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError

@@ -18,7 +18,7 @@ def publish(node, opts, t, torque, speed, speed_every):
     (Hz, for the log line), .loop (repeat until interrupted); speed_every: publish every n-th
     speed sample (torque at every sample).
     """
-    from gear_twin.ros.node import _qos
+    from gear_twin.ros.parameters import _qos
     from geometry_msgs.msg import TwistStamped, WrenchStamped
     from sensor_msgs.msg import JointState
     qos = _qos(opts.qos, 100)
