@@ -24,13 +24,9 @@ from gear_twin.twin.windows import FLAGS, QUANTITIES, STATS
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
+from test_node import Ros, twist, wrench
 import yaml
 
 DOMAIN = 177
@@ -174,65 +170,13 @@ def test_start_transient_is_below_the_tolerance_after_the_settling_time(gearset)
 
 # --- the node ---------------------------------------------------------------------------------
 
-class Ros:
-    def __init__(self):
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.helper = rclpy.create_node('loss_helper', context=self.context)
-        self.executor.add_node(self.helper)
-        self.nodes = [self.helper]
-
-    def twin(self, ns, **params):
-        node = TwinNode(context=self.context, namespace=ns,
-                        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def spin_until(self, predicate, timeout=30.0):
-        future = Future()
-        timer = self.helper.create_timer(
-            0.005, lambda: predicate() and not future.done() and future.set_result(True))
-        try:
-            self.executor.spin_until_future_complete(future, timeout_sec=timeout)
-        finally:
-            self.helper.destroy_timer(timer)
-        return future.done()
-
-    def spin_for(self, seconds):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def close(self):
-        for n in self.nodes:
-            n.destroy_node()
-        self.executor.shutdown()
-        rclpy.shutdown(context=self.context)
-
-
 @pytest.fixture
 def ros():
-    r = Ros()
+    r = Ros(domain=DOMAIN)            # test_node's helper, on this module's own domain
     try:
         yield r
     finally:
         r.close()
-
-
-def wrench(stamp, torque):
-    m = WrenchStamped()
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-    m.wrench.torque.z = float(torque)
-    return m
-
-
-def twist(stamp, speed):
-    m = TwistStamped()
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-    m.twist.angular.z = float(speed)
-    return m
 
 
 class Outputs:

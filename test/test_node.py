@@ -53,9 +53,9 @@ def gearset():
 class Ros:
     """One Context + SingleThreadedExecutor, with helpers to spin until something happens."""
 
-    def __init__(self, executor=SingleThreadedExecutor):
+    def __init__(self, executor=SingleThreadedExecutor, domain=DOMAIN):
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN)
+        rclpy.init(context=self.context, domain_id=domain)
         self.executor = executor(context=self.context)
         self.nodes = []
         self.helper = self.add(rclpy.create_node('test_helper', context=self.context))
@@ -83,6 +83,12 @@ class Ros:
         finally:
             self.helper.destroy_timer(timer)
         return future.done()
+
+    def spin_for(self, seconds):
+        """Spin for a while whatever happens."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
 
     def call(self, srv_type, name, request, timeout=5.0):
         client = self.helper.create_client(srv_type, name)
