@@ -22,7 +22,7 @@ TYPICAL_COLD_S = 45.0
 ENTRY_POINTS = (('dynamics', '_kernel'), ('twin', '_advance_windows'), ('twin', '_check_block'),
                 ('inputs', '_resample2'), ('windows', '_window_table'), ('fatigue', '_feed'),
                 ('stress', '_estimate'), ('pair_kernel', 'pair_kernel'),
-                ('pair_stress', '_estimate_pairs'))
+                ('pair_stress', '_estimate_pairs'), ('pair_windows', '_pair_windows'))
 
 
 def cache_state():

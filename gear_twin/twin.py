@@ -15,7 +15,8 @@ dynamic sub-cycles of the mesh and body modes inside the passage, is what is cou
 
 Fast path: Twin.advance_windows(torque, speed, window) gives what the node publishes, the
 window table of windows.window_values, bit-identical to advance + window_values and with the
-same state afterwards, at a quarter of the cost (three compiled calls; bench/twin_fast.py).
+same state afterwards, at a quarter of the cost (three compiled calls; bench/twin_fast.py);
+pair models (stiffness_model ltca) have their own compiled pipeline (gear_twin.pair_windows).
 """
 
 from dataclasses import dataclass
@@ -33,7 +34,7 @@ from gear_twin.geometry import pair_geometry
 from gear_twin.pair_stress import estimate_pairs, pair_stress_tables
 from gear_twin.resonance import campbell, modes_of, ResonanceChecker
 from gear_twin.stress import _estimate, estimate, make_tables, von_mises_field
-from gear_twin.windows import _window_table, LIFE_CLAMP, QUANTITIES, STATS, window_values
+from gear_twin.windows import _window_table, LIFE_CLAMP, QUANTITIES, STATS
 import numba
 from numba.core import types
 from numba.core.typing.typeof import typeof_impl
@@ -357,11 +358,13 @@ class Twin:
         afterwards is that of advance, so the two can be interleaved freely.
 
         Three compiled calls and no per-block allocation besides the results: the input
-        check, dynamics._kernel itself (the same compiled code advance runs) and one pipeline
-        for the stress estimate, tooth ids, both fatigue updates, the warning inputs and the
-        window statistics; advance + window_values stays the reference, reproduced bit for
-        bit. Raises ValueError for bad shapes, a window that does not divide the block,
-        non-finite or negative-speed input, without touching the state.
+        check, the dynamics kernel itself (the same compiled code advance runs: dynamics._kernel,
+        or pair_kernel for a pair model) and one pipeline for the stress estimate, tooth ids,
+        both fatigue updates, the warning inputs and the window statistics (for a pair model
+        pair_windows._pair_windows: per-pair stress, damage per tooth); advance +
+        window_values stays the reference, reproduced bit for bit. Raises ValueError for bad
+        shapes, a window that does not divide the block, non-finite or negative-speed input,
+        without touching the state.
         """
         torque = np.ascontiguousarray(torque, dtype=np.float64)
         speed = np.ascontiguousarray(speed, dtype=np.float64)
@@ -381,22 +384,20 @@ class Twin:
         flags = speed.flags
         if not (flags.writeable and flags.aligned):
             speed = speed.copy()
-        if self.pair_tables is not None:
-            # The pair model (per-pair stress and damage) runs advance itself: bit-identical
-            # by construction, not the compiled single-pair pipeline (see the README).
-            block = self.advance(torque, speed)
-            k = n // window
-            return WindowResult(window_values(block, k),
-                                block.low_load.reshape(k, window).any(axis=1),
-                                (block.contact != 1).reshape(k, window).any(axis=1),
-                                block.warnings)
         fast = self._fast
         if (fast is None or fast.n < n or fast.state is not self.state
                 or fast.model is not self.model or fast.resonance is not self.resonance
-                or fast.fatigue is not self.fatigue or fast.tables is not self.tables):
+                or fast.fatigue is not self.fatigue
+                or fast.tables is not (self.tables if self.pair_tables is None
+                                       else self.pair_tables)):
             # Grow by doubling, so a slowly growing block size reallocates only a few times.
             cap = n if fast is None else max(n, 2 * fast.n if fast.n < n else fast.n)
-            fast = self._fast = _FastPath(self, cap)
+            if self.pair_tables is None:
+                fast = self._fast = _FastPath(self, cap)
+            else:
+                # The pair model's own pipeline (per-pair stress, damage per tooth).
+                from gear_twin.pair_windows import PairFastPath
+                fast = self._fast = PairFastPath(self, cap)
         fp, fw = self.fatigue
         if fast.block_key != (n, fp.time_constant, fw.time_constant):
             fast.set_block(n, self.dt, self.fatigue)
@@ -405,10 +406,7 @@ class Twin:
             if smin != smin:
                 raise ValueError('Twin.advance_windows: torque and speed must be finite')
             raise ValueError(f'Twin.advance_windows: speed = {smin:g} rad/s: allowed [0, inf)')
-        ka = fast.kargs
-        ka[27] = torque
-        ka[28] = speed
-        fast.kernel(*ka)
+        fast.run_kernel(torque, speed)
         k = n // window
         values = np.empty((k, _N_QUANTITIES, _N_STATS))
         low = np.empty(k, dtype=np.bool_)
@@ -739,6 +737,13 @@ class _FastPath:
         for g, f in enumerate(fatigue):
             self.block[1 + g] = 1.0 - math.exp(-duration / f.time_constant)
         self.block_key = (n, fatigue[0].time_constant, fatigue[1].time_constant)
+
+    def run_kernel(self, torque, speed):
+        """Run dynamics._kernel on the block (state arrays updated in place)."""
+        ka = self.kargs
+        ka[27] = torque
+        ka[28] = speed
+        self.kernel(*ka)
 
 
 @numba.njit(cache=True, nogil=True)

@@ -262,7 +262,7 @@ def test_ltca_quasi_static_load_sharing_and_k_with_the_design_relief(gearset):
     cell = np.searchsorted(table.phase, ph, side='right') - 1
     since = (ph - table.phase[cell]) / (w * gs.pinion.teeth / (2 * math.pi))
     settled = (since > 0.025) | (cell == cell[0])
-    assert np.count_nonzero(settled) > 400 and np.unique(cell).size > 20
+    assert np.count_nonzero(settled) > 400 and np.unique(cell).size >= 15
     for i in idx[settled]:
         _, static = table_static(table, force, block.mesh_phase[i],
                                  cycle=int(block.mesh_cycle[i]))

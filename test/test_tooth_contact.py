@@ -415,3 +415,43 @@ def test_ltca_tool_prints_json_and_png(tmp_path, capsys, paper):
     assert png.stat().st_size > 20000
     assert ltca_tool.main(['--config', str(CONFIG), '--relief-um', '0,500']) == 2
     assert '--relief-um' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('source', ['analytic', 'fe'])
+def test_adaptive_cells_hold_the_lste_and_load_sharing_of_the_fine_table(paper, basis, source):
+    # The adaptive table (the default) against a 2000-cell uniform table of the same pair:
+    # LSTE within 2 % of its peak-to-peak and 0.2 % of the deflection (the k tolerance, 1 %,
+    # acts on the pair deflection), pair loads within 0.6 % of the load, at
+    # half, once and twice the rated load; every cell within the stated tolerances of k and r.
+    geom = pair_geometry(paper)
+    comp = tc.pair_compliance(paper, basis if source == 'fe' else None, geom)
+    tab = tc.pair_table(paper, geom, comp=comp)
+    fine = tc.pair_table(paper, geom, comp=comp, n_cells=2000)
+    assert tab.n_cells < tc.table_cells(paper, geom, 100).size
+    marks = tc._marks(paper, geom, tc.MAX_CORNER_GAP)
+    assert all(np.min(np.abs(tab.phase - m)) < 1e-12 for m in marks)
+    w = tc.rated_normal_force(paper, geom)
+    ph = (np.arange(3000) + 0.5) / 3000
+    for load in (0.5 * w, w, 2.0 * w):
+        d0, f0 = tc.table_static(fine, load, ph)
+        d, f = tc.table_static(tab, load, ph)
+        err = np.max(np.abs(d - d0))
+        assert err < 0.02 * np.ptp(d0) and err < 2e-3 * np.mean(d0)
+        assert np.max(np.abs(f - f0)) < 6e-3 * load
+    # Independent check of the cell tolerances on a fine grid inside every cell.
+    c_s = tab.series_compliance
+    for p in range(tab.n_cells):
+        a, b = tab.phase[p], tab.cell_end[p]
+        x = np.linspace(a, b, 41)
+        s = tc.slot_positions(geom, x)
+        k_exact = 1.0 / (comp.own(s) - c_s)
+        r_exact = tc.separations(paper, geom, x, [0], max_gap=np.inf)[0]
+        for j in range(tab.n_slots):
+            if not np.isfinite(tab.separation[0, j, p, 0]):
+                continue
+            kc = tab.stiffness[0, j, p]
+            assert np.all(np.abs(k_exact[:, j] - kc) <= 1.0001 * tc.STIFFNESS_TOLERANCE * kc)
+            r_tab = tab.separation_at(x[1:-1])[:, j]
+            tol = tc.SEPARATION_TOLERANCE * np.maximum(
+                1.0, r_exact[1:-1, j] / tc.SEPARATION_REFERENCE)
+            assert np.all(np.abs(r_tab - r_exact[1:-1, j]) <= 1.05 * tol + 1e-15)
