@@ -7,8 +7,10 @@ timings are the best of several repeats (per window, microseconds), for k = 1 an
 per call, a noisy measured speed, and where the time goes (the three compiled calls alone;
 dynamics._kernel is the floor). These run the square-wave stiffness (the compiled 2-pair
 pipeline is its subject). The gear set's default stiffness model (``ltca``: the loaded tooth
-contact, a pair model) takes the Python path in advance_windows (advance + window_values); it is
-timed in the same run beside the square wave, k = 1 and k = 20. Last line:
+contact, a pair model) runs its own compiled pipeline in advance_windows (the pair kernel, then
+gear_twin.pair_windows: per-pair stress, damage per tooth, window table; checked equal to
+advance + window_values here); it is timed in the same run beside the square wave, k = 1 and
+k = 20. Last line:
 ``twin_fast: us_per_window=<a> us_per_window_slow=<b> speedup=<c> modes=20
 us_per_window_ltca=<d> us_per_window_ltca_k20=<e> ltca_vs_square=<d/a>``.
 """
