@@ -8,7 +8,7 @@ per call, a noisy measured speed, and where the time goes (the three compiled ca
 dynamics._kernel is the floor). These run the square-wave stiffness (the compiled 2-pair
 pipeline is its subject). The gear set's default stiffness model (``ltca``: the loaded tooth
 contact, a pair model) runs its own compiled pipeline in advance_windows (the pair kernel, then
-gear_twin.pair_windows: per-pair stress, damage per tooth, window table; checked equal to
+gear_twin.twin.pair_windows: per-pair stress, damage per tooth, window table; checked equal to
 advance + window_values here); it is timed in the same run beside the square wave, k = 1 and
 k = 20. Last line:
 ``twin_fast: us_per_window=<a> us_per_window_slow=<b> speedup=<c> modes=20
@@ -57,11 +57,11 @@ def main(argv=None):
     ap.add_argument('--repeats', type=int, default=7)
     args = ap.parse_args(argv)
 
-    from gear_twin import dynamics
-    from gear_twin.params import load_gearset
-    from gear_twin.resources import default_gearset_path
-    from gear_twin.twin import Twin
-    from gear_twin.windows import window_values
+    from gear_twin.model import dynamics
+    from gear_twin.model.params import load_gearset
+    from gear_twin.model.resources import default_gearset_path
+    from gear_twin.twin.twin import Twin
+    from gear_twin.twin.windows import window_values
 
     gs_default = load_gearset(default_gearset_path())
     gs = gs_default.with_model(stiffness_model='square_wave')   # the compiled pipeline's case

@@ -11,14 +11,14 @@ import importlib.util
 import math
 from pathlib import Path
 
-from gear_twin.dynamics import DynamicsState, with_pairs
-from gear_twin.pair_stress import pair_stress_tables
-from gear_twin.pair_windows import PairFastPath
-from gear_twin.pairs import PairTable
-from gear_twin.params import load_gearset
-from gear_twin.resources import default_gearset_path
-from gear_twin.twin import Twin
-from gear_twin.windows import QUANTITIES, window_values
+from gear_twin.model.dynamics import DynamicsState, with_pairs
+from gear_twin.model.pair_stress import pair_stress_tables
+from gear_twin.model.pairs import PairTable
+from gear_twin.model.params import load_gearset
+from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.pair_windows import PairFastPath
+from gear_twin.twin.twin import Twin
+from gear_twin.twin.windows import QUANTITIES, window_values
 import numpy as np
 import pytest
 
