@@ -6,9 +6,10 @@ gear_twin.twin.twin publishes, from its own per-pair results: the pair kernel
 (model/pair_kernel.py), then in one compiled call the per-pair root and Hertz stress
 (pair_stress._estimate_pairs), the tooth of every slot (pair m = mesh cycle +
 tooth_offset[j]), the damage of each tooth (fatigue._damage_update, slots fed two per row as
-Twin.advance feeds them), the remaining life, the warning inputs and the window statistics (windows._window_table). The same compiled
-functions on the same numbers as Twin.advance + windows.window_values: bit-identical results
-(test/test_pair_windows.py), without the per-sample Python of that path. No ROS imports.
+Twin.advance feeds them), the remaining life, the warning inputs and the window statistics
+(windows._window_table). The same compiled functions on the same numbers as Twin.advance +
+windows.window_values: bit-identical results (test/test_pair_windows.py), without the
+per-sample Python of that path. No ROS imports.
 """
 
 import math
