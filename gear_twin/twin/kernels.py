@@ -23,7 +23,7 @@ ENTRY_POINTS = (('model.dynamics', '_kernel'), ('twin.twin', '_advance_windows')
                 ('twin.twin', '_check_block'), ('twin.inputs', '_resample2'),
                 ('twin.windows', '_window_table'), ('model.fatigue', '_feed'),
                 ('model.stress', '_estimate'), ('model.pair_kernel', 'pair_kernel'),
-                ('model.pair_stress', '_estimate_pairs'))
+                ('model.pair_stress', '_estimate_pairs'), ('twin.pair_windows', '_pair_windows'))
 
 
 def cache_state():
