@@ -154,9 +154,15 @@ def _live_stretch(bag_dir, basis_path, config, out_dir, seconds, start_offset,
         time.sleep(0.1)
     time.sleep(seconds)
     player_log = _stop(player)
+    rc_player = player.returncode
+    if rc_player == -signal.SIGINT:
+        # Our SIGINT reached the player outside its handler (start-up or tear-down): it was
+        # stopped as asked. Anything else non-zero is the player's own failure.
+        player_log += '\n(stopped by the demo with SIGINT)'
+        rc_player = 0
     _stop(node)
     reader.join(20.0)
-    return live_bag, node.returncode, lines, player.returncode, player_log
+    return live_bag, node.returncode, lines, rc_player, player_log
 
 
 def _stop(proc, timeout=20.0):

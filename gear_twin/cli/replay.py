@@ -90,6 +90,7 @@ def main(args=None):
 
 
 def _main_paced(opts, ros_argv):
+    import signal
     import threading
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -110,6 +111,9 @@ def _main_paced(opts, ros_argv):
     except (KeyboardInterrupt, ExternalShutdownException):
         stop.set()
     finally:
+        # Ctrl-C (SIGINT) is how a paced replay is stopped: one that lands while it tears down
+        # (the bag just ended) must not turn a finished replay into a KeyboardInterrupt exit.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
