@@ -39,8 +39,8 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
     """
     Cyclic-symmetry FE precompute of both gears; return (ModalBasis, report[, parts]).
 
-    solver: 'auto' (SuperLU for small sectors, PARDISO above cyclic.AUTO_PARDISO_DOFS),
-    'pardiso' or 'scipy'. keep=True also returns {gear: (SectorMesh, GearCyclicResult, ring
+    solver: 'auto' or 'pardiso' (MKL PARDISO, complex Hermitian), 'scipy' (SuperLU, the
+    fallback without MKL). keep=True also returns {gear: (SectorMesh, GearCyclicResult, ring
     GearMesh, RingMap)} for expansion (mode-shape views, tests).
     """
     from gear_twin.precompute import _versions

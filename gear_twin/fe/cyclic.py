@@ -12,13 +12,14 @@ cyclic constraint between its cut faces
 left face; bore fixed) U = T_k V, T_k = T0 + e^{i k alpha} T1, and the sector matrices give the
 Hermitian K_k = T_k^H K T_k = A0 + c A1 + conj(c) A1^T (c = e^{i k alpha}; A0 = T0^T K T0 +
 T1^T K T1, A1 = T0^T K T1), the same for M. Harmonic k and z - k are complex conjugates, so
-k = 0 .. floor(z/2) covers the ring. K_k is solved in its real form [[Re, -Im], [Im, Re]] (real
-symmetric, positive definite with the bore fixed: the existing PARDISO / SuperLU factorisations
-and the shift-invert eigen solve of ``gear_twin.fe.eigen``): for 0 < k < z/2 every eigenvalue
-appears twice, [x; y] and [-y; x] being V = x + i y and i V.
+k = 0 .. floor(z/2) covers the ring. K_k is Hermitian positive definite with the bore fixed
+(real symmetric for k = 0 and z/2) and is factorised as such (PARDISO mtype 4: one complex
+factorisation of n_i dofs instead of a real one of 2 n_i, whose every eigenvalue would appear
+twice); all harmonics share one sparsity pattern (``HarmonicMatrices``), so the symbolic
+analysis is done once per gear. The modes come from a complex block shift-invert Lanczos.
 
-Modes (``solve_cyclic``): k = 0 and k = z/2 give single real modes; each other complex mode V
-gives the degenerate pair of real standing waves Re(e^{i k j alpha} W) (cos) and
+Modes (``solve_gear_cyclic``): k = 0 and k = z/2 give single real modes; each other complex
+mode V gives the degenerate pair of real standing waves Re(e^{i k j alpha} W) (cos) and
 Im(e^{i k j alpha} W) (sin), W = e^{i theta} V. theta is chosen so that the cos wave carries the
 most participation of the reference tooth over the contact positions (sum_s p_s^2, max when
 2 theta = -arg sum_s c_s^2, c_s = V^T f_s) and the sin wave the least: the twin's view of the
@@ -28,7 +29,7 @@ N over all k and both gears are kept, each labelled with its gear, nodal diamete
 Static unit loads on the reference tooth (copy 0) of the ring: F_k = f for every k (the load's
 discrete Fourier transform), K_k U_k = T_k^H f with the same factorisation as the eigen solve of
 k, and u_j = (1/z) [U_0 + sum_{0<k<z/2} 2 Re(e^{i k j alpha} U_k) + (-1)^j U_{z/2}]. This is
-faster than the full-ring static solve: floor(z/2) + 1 sector factorisations of twice the
+faster than the full-ring static solve: floor(z/2) + 1 sector factorisations of the
 sector's dofs each cost a few per cent of one factorisation of the ring (3D fill grows faster
 than linearly), and they are already made for the eigen solve.
 """
@@ -44,7 +45,6 @@ import numpy as np
 import scipy.sparse as sp
 
 WAVES = ('single', 'cos', 'sin')
-AUTO_PARDISO_DOFS = 12000
 PROBE_MARGIN = 1e-3     # a harmonic is skipped when its probed lowest mode is this far above
 
 
@@ -75,21 +75,6 @@ class CyclicOperators:
         """Return True for k = 0 and k = z/2 (real constraint, single modes)."""
         z = self.sector.teeth
         return k == 0 or 2 * k == z
-
-    def matrices(self, k):
-        """Real-form (K, M) of harmonic k: (n_i, n_i) when real, else (2 n_i, 2 n_i)."""
-        theta = 2.0 * math.pi * k / self.sector.teeth
-        c, s = math.cos(theta), math.sin(theta)
-        out = []
-        for a0, a1 in ((self.k0, self.k1), (self.m0, self.m1)):
-            sym = a1 + a1.T
-            re = (a0 + c * sym).tocsr()
-            if self.is_real(k):
-                out.append(re)
-                continue
-            im = (s * (a1 - a1.T)).tocsr()
-            out.append(sp.bmat([[re, -im], [im, re]], format='csr'))
-        return tuple(out)
 
     def expand(self, k, v):
         """Sector displacement U = T_k V (3 n_s, ...) complex from V (n_i, ...) complex."""
@@ -202,31 +187,53 @@ def _pair_phase(v, f):
     return -0.5 * np.angle(q) if abs(q) > 1e-300 else 0.0
 
 
-def _complex_modes(ops, k, omega2, shapes, n_i, n_keep):
+class HarmonicMatrices:
     """
-    Complex modes V of harmonic k from the real-form eigenpairs (ascending), at most n_keep.
+    K_k and M_k of every harmonic on one fixed sparsity pattern (the union of A0, A1, A1^T).
 
-    Every real-form vector [x; y] gives the complex eigenvector x + i y; a degenerate pair
-    gives V and (a multiple of) i V. Vectors are M_k-orthogonalised (Hermitian) against the
-    accepted ones of the same eigenvalue and kept when independent, so a pair partner that the
-    Lanczos iteration missed costs nothing. Returns a list of (omega2, V (n_i,) complex,
-    V^H M_k V = 1).
+    ``stiffness(k)`` / ``mass(k)``: the (n_i, n_i) Hermitian CSR matrices A0 + c A1 + conj(c)
+    A1^T, c = e^{i k alpha}, real for k = 0 and z/2, complex otherwise; every harmonic has the
+    same pattern (no entry dropped where c cancels it), so one symbolic analysis serves all of
+    them (``eigen._PardisoFactor.refactor``).
     """
-    c = np.exp(2j * math.pi * k / ops.sector.teeth)
-    mk = (ops.m0 + c * ops.m1 + np.conj(c) * ops.m1.T).tocsr()
-    out = []
-    for i in range(len(omega2)):
-        v = shapes[:n_i, i] + 1j * shapes[n_i:, i]
-        near = [w for lam, w in out if abs(lam - omega2[i]) <= 1e-6 * abs(omega2[i])]
-        for w in near:
-            v = v - w * np.vdot(w, mk @ v)
-        nrm = np.vdot(v, mk @ v).real
-        if nrm < 0.25:                       # the partner i V of an accepted mode
-            continue
-        out.append((omega2[i], v / math.sqrt(nrm)))
-        if len(out) == n_keep:
-            break
-    return out
+
+    def __init__(self, ops):
+        self.ops = ops
+        n = ops.n_independent
+        mats = (ops.k0, ops.k1, ops.k1.T.tocsr(), ops.m0, ops.m1, ops.m1.T.tocsr())
+        union = abs(mats[0]) + abs(mats[1]) + abs(mats[2]) + abs(mats[3]) + abs(mats[4]) \
+            + abs(mats[5])
+        union = sp.csr_matrix(union)
+        union.sum_duplicates()
+        union.sort_indices()
+        rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(union.indptr))
+        lin = rows * n + union.indices
+        self._indptr, self._indices = union.indptr.copy(), union.indices.copy()
+        self._parts = []
+        for a in mats:
+            a = sp.csr_matrix(a)
+            a.sum_duplicates()
+            a.sort_indices()
+            r = np.repeat(np.arange(n, dtype=np.int64), np.diff(a.indptr))
+            self._parts.append((np.searchsorted(lin, r * n + a.indices), a.data.copy()))
+        self.n = n
+
+    def _build(self, k, first):
+        z = self.ops.sector.teeth
+        c = np.exp(2j * math.pi * k / z)
+        real = self.ops.is_real(k)
+        data = np.zeros(self._indices.size, dtype=float if real else complex)
+        for (pos, val), w in zip(self._parts[first:first + 3], (1.0, c, np.conj(c))):
+            data[pos] += (w.real if real else w) * val
+        return sp.csr_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
+
+    def stiffness(self, k):
+        """Return K_k (CSR, fixed pattern)."""
+        return self._build(k, 0)
+
+    def mass(self, k):
+        """Return M_k (CSR, fixed pattern)."""
+        return self._build(k, 3)
 
 
 def _sign_fix(w):
@@ -236,95 +243,111 @@ def _sign_fix(w):
     return -w if r[i] < 0.0 else w
 
 
+class _Factors:
+    """One factorisation per harmonic class (real k = 0, z/2; complex): analysed once each."""
+
+    def __init__(self, solver):
+        self.solver = solver
+        self.made = {}
+
+    def factor(self, a, real):
+        if self.solver != 'pardiso':
+            return eigen.factorise(a, 'scipy', positive_definite=True), True
+        old = self.made.get(real)
+        if old is None:
+            self.made[real] = eigen.factorise(a, 'pardiso', positive_definite=True)
+            return self.made[real], False
+        old.refactor(a)
+        return old, False
+
+    def free(self):
+        for f in self.made.values():
+            f.free()
+        self.made = {}
+
+
 def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
-                      method='arpack', ops=None, progress=None, threshold=np.inf,
-                      prune=True):
+                      method='block', ops=None, progress=None, threshold=np.inf,
+                      prune=True, threads=1):
     """
     Cyclic modal and static solve of one gear's sector over k = 0 .. floor(z/2).
 
-    n_modes: the number of lowest ring modes wanted from this gear (each harmonic is asked for
-    enough to hold them: n_modes for k = 0, z/2, ceil(n_modes / 2) complex modes otherwise).
-    unit_loads: (3 n_s, S) sector load vectors on the reference tooth (or None). solver:
-    'pardiso', 'scipy' or 'auto' (SuperLU below AUTO_PARDISO_DOFS, where PARDISO's set-up costs
-    more than it saves). threshold: omega2 (rad^2/s^2) above which no mode is wanted (e.g. the
-    other gear's n-th mode). Every harmonic is factorised (the static loads need all of them);
-    the eigen solve of a harmonic whose lowest mode (probed first) lies above the n-th lowest
-    kept so far by PROBE_MARGIN is skipped (prune=False solves all): exact, the cut only falls
-    and the probe is converged far tighter than the margin. Returns a GearCyclicResult with
-    the n_modes lowest modes (fewer if threshold cuts them).
+    Each harmonic k is solved in its Hermitian complex form (k = 0, z/2: real symmetric) with
+    one PARDISO factorisation of K_k (complex Hermitian positive definite, mtype 4; the
+    symbolic analysis shared by all harmonics of the gear) and a block shift-invert Lanczos
+    (``eigen.block_krylov_modes``, complex Hermitian) for its modes: n_modes for k = 0, z/2,
+    ceil(n_modes / 2) complex modes (each a degenerate pair of standing waves) otherwise.
+    unit_loads: (3 n_s, S) sector load vectors on the reference tooth (or None): solved with
+    the same factorisation. solver: 'pardiso' or 'auto' (PARDISO when MKL loads), 'scipy'
+    (every harmonic gets its own SuperLU: the fallback without MKL). threshold: omega2 (rad^2/s^2) above which no mode is
+    wanted (e.g. the other gear's n-th mode). Every harmonic is factorised (the static loads
+    need all of them); the eigen solve of a harmonic whose lowest mode (a block Lanczos probe,
+    converged to 1e-8) lies above the n-th lowest kept so far by PROBE_MARGIN is skipped
+    (prune=False solves all): the cut only falls as modes are added. method: 'block' (the
+    only one; kept for the call signature of the full-ring path). threads: MKL threads for
+    the factorisations (1: many small factorisations on a shared machine). Returns a
+    GearCyclicResult with the n_modes lowest modes (fewer if threshold cuts them).
     """
     t0 = time.perf_counter()
     ops = cyclic_operators(sector, material) if ops is None else ops
     z = sector.teeth
+    hm = HarmonicMatrices(ops)
     t_assemble = time.perf_counter() - t0
+    use = 'pardiso' if solver in ('auto', 'pardiso') and eigen.pardiso_available() else 'scipy'
+    facs = _Factors(use)
     cand = []                                  # (omega2, k, wave, W, residual)
     statics = []
-    n_i = ops.n_independent
     t_fac = t_eig = t_stat = 0.0
     res_m = res_k = res_e = 0.0
-    used = solver
-    biggest = 0
     skipped = []
-    for k in ops.harmonics():
-        kk, mm = ops.matrices(k)
-        real = ops.is_real(k)
-        want = n_modes if real else 2 * int(math.ceil(n_modes / 2)) + 2
-        want = min(want, kk.shape[0] - 2)
-        ta = time.perf_counter()
-        use = solver if solver != 'auto' else ('scipy' if kk.shape[0] < AUTO_PARDISO_DOFS
-                                               else 'pardiso')
-        fac = eigen.factorise(kk, use, positive_definite=True)
-        used = 'pardiso' if isinstance(fac, eigen._PardisoFactor) else 'scipy'
-        tb = time.perf_counter()
-        biggest = max(biggest, kk.shape[0])
-        cut = _nth(cand, n_modes, threshold)
-        res = None
-        if prune and np.isfinite(cut):
-            # probe the lowest eigenvalue: a harmonic whose lowest mode lies above the n-th
-            # lowest kept so far cannot contribute (the cut only falls as modes are added)
-            # (a loose tolerance: Ritz values within ~1e-6 relative, the margin is 1e-3)
-            probe = eigen.modes(kk, mm, 1 if real else 2, solver=use, factor=fac,
-                                method=method, tol=1e-6)
-            if probe.omega2[0] >= cut * (1.0 + PROBE_MARGIN):
-                skipped.append(k)
-                res = probe
-        if res is None:
-            res = eigen.modes(kk, mm, want, solver=use, factor=fac, method=method)
-        tc = time.perf_counter()
-        res_m, res_k = max(res_m, res.residual_mass), max(res_k, res.residual_stiffness)
-        res_e = max(res_e, res.residual_equation)
-        resid = max(res.residual_mass, res.residual_stiffness)
-        if k in skipped:
-            pass
-        elif real:
-            for i in range(len(res.omega2)):
-                u = ops.expand(k, res.shapes[:, i].astype(complex))
-                w = _sign_fix(u * math.sqrt(1.0 / z))
-                cand.append((res.omega2[i], k, 0, w, resid))
-        else:
-            for lam, v in _complex_modes(ops, k, res.omega2, res.shapes, n_i,
-                                         int(math.ceil(n_modes / 2))):
-                u = ops.expand(k, v)
-                th = _pair_phase(u, unit_loads)
-                wc = _sign_fix(np.exp(1j * th) * u * math.sqrt(2.0 / z))
-                ws = _sign_fix(-1j * wc)
-                cand.append((lam, k, 1, wc, resid))
-                cand.append((lam, k, 2, ws, resid))
-        if unit_loads is not None:
-            rhs = ops.reduce(k, unit_loads)
-            if real:
-                x = fac.solve(np.ascontiguousarray(rhs.real)).astype(complex)
-            else:
-                xr = fac.solve(np.vstack([rhs.real, rhs.imag]))
-                x = xr[:n_i] + 1j * xr[n_i:]
-            statics.append(ops.expand(k, x))
-        td = time.perf_counter()
-        fac.free()
-        t_fac += tb - ta
-        t_eig += tc - tb
-        t_stat += td - tc
-        if progress:
-            progress(k)
+    n_pair = int(math.ceil(n_modes / 2))
+    with eigen.mkl_threads(threads):
+        try:
+            for k in ops.harmonics():
+                real = ops.is_real(k)
+                kk, mm = hm.stiffness(k), hm.mass(k)
+                want = min(n_modes if real else n_pair, kk.shape[0] - 2)
+                ta = time.perf_counter()
+                fac, own = facs.factor(kk, real)
+                tb = time.perf_counter()
+                cut = _nth(cand, n_modes, threshold)
+                solved = None
+                if prune and np.isfinite(cut):
+                    # probe the lowest eigenvalue: a harmonic whose lowest mode lies above the
+                    # n-th lowest kept so far cannot contribute
+                    w1, _ = eigen.block_krylov_modes(kk, mm, 1, fac.solve, tol=1e-8, block=4)
+                    if w1[0] >= cut * (1.0 + PROBE_MARGIN):
+                        skipped.append(k)
+                        solved = False
+                if solved is None:
+                    w2, phi = eigen.block_krylov_modes(kk, mm, want, fac.solve, tol=1e-12)
+                    r_m, r_k, r_e = eigen.orthogonality_residuals(kk, mm, phi, w2)
+                    res_m, res_k, res_e = max(res_m, r_m), max(res_k, r_k), max(res_e, r_e)
+                    resid = max(r_m, r_k)
+                    for i in range(w2.size):
+                        u = ops.expand(k, phi[:, i].astype(complex))
+                        if real:
+                            cand.append((w2[i], k, 0, _sign_fix(u * math.sqrt(1.0 / z)), resid))
+                            continue
+                        th = _pair_phase(u, unit_loads)
+                        wc = _sign_fix(np.exp(1j * th) * u * math.sqrt(2.0 / z))
+                        cand.append((w2[i], k, 1, wc, resid))
+                        cand.append((w2[i], k, 2, _sign_fix(-1j * wc), resid))
+                tc = time.perf_counter()
+                if unit_loads is not None:
+                    rhs = ops.reduce(k, unit_loads)
+                    x = fac.solve(np.ascontiguousarray(rhs.real)) if real else fac.solve(rhs)
+                    statics.append(ops.expand(k, np.asarray(x, dtype=complex)))
+                td = time.perf_counter()
+                if own:
+                    fac.free()
+                t_fac += tb - ta
+                t_eig += tc - tb
+                t_stat += td - tc
+                if progress:
+                    progress(k)
+        finally:
+            facs.free()
     cand.sort(key=lambda c: (c[0], c[1], c[2]))
     keep = [c for c in cand[:n_modes] if c[0] <= threshold * (1.0 + 1e-9)]
     modes = CyclicModes(omega2=np.array([c[0] for c in keep]),
@@ -337,8 +360,8 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
                             seconds={'assemble': round(t_assemble, 3),
                                      'factorise': round(t_fac, 3), 'eigen': round(t_eig, 3),
                                      'static': round(t_stat, 3)},
-                            solver=used, residual_mass=res_m, residual_stiffness=res_k,
-                            residual_equation=res_e, factor_dofs=biggest,
+                            solver=use, residual_mass=res_m, residual_stiffness=res_k,
+                            residual_equation=res_e, factor_dofs=ops.n_independent,
                             skipped_harmonics=tuple(skipped))
 
 

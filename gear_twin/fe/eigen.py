@@ -11,6 +11,7 @@ K - sigma M as OPinv; modes are mass-normalised.
 """
 
 from dataclasses import dataclass
+import functools
 import time
 
 import numpy as np
@@ -24,32 +25,84 @@ class FactorisationError(RuntimeError):
     """A factorisation failed (singular or indefinite matrix where it must not be)."""
 
 
-def pardiso_available():
-    """Return True when pypardiso and its MKL library load."""
+@functools.lru_cache(maxsize=1)
+def _mkl():
+    """
+    The MKL PARDISO entry point, looked up once per process (or None when MKL does not load).
+
+    pypardiso's PyPardisoSolver searches the file system for libmkl_rt on every construction
+    (a recursive glob of the environment: about 1.7 s each at the paper scale's many small
+    factorisations); its ctypes function is taken once and reused by every factorisation.
+    """
     try:
         import pypardiso
-        pypardiso.PyPardisoSolver()
+        solver = pypardiso.PyPardisoSolver()
     except (ImportError, OSError):
+        return None
+    return solver.libmkl, solver._mkl_pardiso, solver._pt_type
+
+
+def pardiso_available():
+    """Return True when pypardiso and its MKL library load."""
+    return _mkl() is not None
+
+
+class mkl_threads:
+    """
+    Limit MKL (PARDISO) to n threads in this thread while the block runs (no-op without MKL).
+
+    Many small factorisations (the cyclic sectors' harmonics, 10-30k dofs) run faster on one
+    thread on a shared 2-core machine: measured 0.96 s against 1.94 s for a 16k-dof complex
+    factorisation, 0.037 s against 0.135 s per back-substitution (load ~4).
+    """
+
+    def __init__(self, n):
+        self.n = int(n)
+        self._old = None
+
+    def __enter__(self):
+        lib = _mkl()
+        if lib is not None and hasattr(lib[0], 'MKL_Set_Num_Threads_Local'):
+            self._old = lib[0].MKL_Set_Num_Threads_Local(self.n)
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            _mkl()[0].MKL_Set_Num_Threads_Local(self._old)
         return False
-    return True
 
 
 class _PardisoFactor:
-    """PARDISO factorisation of a symmetric CSR matrix (kept until free())."""
+    """
+    PARDISO factorisation of a symmetric (real) or Hermitian (complex) CSR matrix.
+
+    Kept until free(). The symbolic analysis (METIS ordering) is done once; refactor(a) with a
+    matrix of the same sparsity pattern redoes only the numeric factorisation (the cyclic
+    harmonics share one pattern). inertia() gives the counts of positive and negative
+    eigenvalues of an indefinite factorisation (Sylvester's law of inertia).
+    """
 
     def __init__(self, a, positive_definite):
-        from pypardiso import PyPardisoSolver
-        upper = sp.triu(a, format='csr')
-        upper.sort_indices()
-        upper.sum_duplicates()
+        lib = _mkl()
+        if lib is None:
+            raise FactorisationError('MKL PARDISO not available')
+        _, self._func, self._pt_type = lib
+        self.complex = np.iscomplexobj(a.data)
+        upper = self._upper(a)
         if np.any(np.diff(upper.indptr) == 0):
             raise FactorisationError('matrix has empty rows (unconstrained dofs?)')
-        self._solver = PyPardisoSolver(mtype=2 if positive_definite else -2)
+        if self.complex:
+            self.mtype = 4 if positive_definite else -4     # Hermitian pd / indefinite
+        else:
+            self.mtype = 2 if positive_definite else -2
+        self._pt = np.zeros(64, dtype=self._pt_type[1])
+        self._perm = np.zeros(0, dtype=np.int32)
         # Non-default iparm: METIS nested dissection, no iterative refinement (the default
         # two refinement steps per solve made back-substitution 4x slower, for residuals that
         # are already ~1e-10), report nnz(L).
-        iparm = self._solver.iparm
+        iparm = np.zeros(64, dtype=np.int32)
         iparm[0], iparm[1], iparm[7], iparm[9], iparm[17] = 1, 2, 0, 8, -1
+        self.iparm = iparm
         self._a = upper
         self._ia = (upper.indptr + 1).astype(np.int32)
         self._ja = (upper.indices + 1).astype(np.int32)
@@ -57,23 +110,44 @@ class _PardisoFactor:
         self._call(12, np.zeros((self.n, 1)))
         self.factor_nnz = int(iparm[17])
 
+    def _upper(self, a):
+        upper = sp.triu(sp.csr_matrix(a), format='csr')
+        upper.sort_indices()
+        upper.sum_duplicates()
+        upper.data = np.ascontiguousarray(upper.data, dtype=complex if self.complex else float)
+        return upper
+
+    def refactor(self, a):
+        """Numeric factorisation of a (same sparsity pattern as the first matrix)."""
+        upper = self._upper(a)
+        if upper.nnz != self._a.nnz or not (np.array_equal(upper.indptr, self._a.indptr)
+                                            and np.array_equal(upper.indices,
+                                                               self._a.indices)):
+            raise ValueError('refactor: the sparsity pattern differs from the analysed one')
+        self._a = upper
+        self._call(22, np.zeros((self.n, 1)))
+
+    def inertia(self):
+        """Return (positive, negative) eigenvalue counts of the factorised matrix."""
+        return int(self.iparm[21]), int(self.iparm[22])
+
     def _call(self, phase, b):
         import ctypes
-        s = self._solver
-        b = np.asfortranarray(b, dtype=np.float64)
+        dtype = np.complex128 if self.complex else np.float64
+        b = np.asfortranarray(b, dtype=dtype)
         x = np.zeros_like(b)
         err = ctypes.c_int32(0)
         i32 = ctypes.POINTER(ctypes.c_int32)
-        f64 = ctypes.POINTER(ctypes.c_double)
-        s._mkl_pardiso(s.pt.ctypes.data_as(ctypes.POINTER(s._pt_type[0])),
-                       ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(1)),
-                       ctypes.byref(ctypes.c_int32(s.mtype)), ctypes.byref(ctypes.c_int32(phase)),
-                       ctypes.byref(ctypes.c_int32(self.n)), self._a.data.ctypes.data_as(f64),
-                       self._ia.ctypes.data_as(i32), self._ja.ctypes.data_as(i32),
-                       s.perm.ctypes.data_as(i32),
-                       ctypes.byref(ctypes.c_int32(b.shape[1] if b.ndim == 2 else 1)),
-                       s.iparm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(0)),
-                       b.ctypes.data_as(f64), x.ctypes.data_as(f64), ctypes.byref(err))
+        vp = ctypes.c_void_p
+        self._func(self._pt.ctypes.data_as(ctypes.POINTER(self._pt_type[0])),
+                   ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(1)),
+                   ctypes.byref(ctypes.c_int32(self.mtype)), ctypes.byref(ctypes.c_int32(phase)),
+                   ctypes.byref(ctypes.c_int32(self.n)), self._a.data.ctypes.data_as(vp),
+                   self._ia.ctypes.data_as(i32), self._ja.ctypes.data_as(i32),
+                   self._perm.ctypes.data_as(i32),
+                   ctypes.byref(ctypes.c_int32(b.shape[1] if b.ndim == 2 else 1)),
+                   self.iparm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(0)),
+                   b.ctypes.data_as(vp), x.ctypes.data_as(vp), ctypes.byref(err))
         if err.value != 0:
             hint = {-4: 'zero pivot (singular matrix)', -2: 'out of memory',
                     -3: 'reordering problem'}.get(err.value, 'see the MKL PARDISO manual')
@@ -82,7 +156,9 @@ class _PardisoFactor:
 
     def solve(self, b):
         """Solve A x = b for b (n,) or (n, m)."""
-        b = np.asarray(b, dtype=np.float64)
+        b = np.asarray(b)
+        if not self.complex and np.iscomplexobj(b):
+            return self.solve(b.real) + 1j * self.solve(b.imag)
         x = self._call(33, b.reshape(self.n, -1))
         return x.reshape(b.shape)
 
@@ -103,8 +179,12 @@ class _SuperLUFactor:
         self.n = a.shape[0]
 
     def solve(self, b):
-        """Solve A x = b for b (n,) or (n, m)."""
-        return self._lu.solve(np.asarray(b, dtype=np.float64))
+        """Solve A x = b for b (n,) or (n, m) (complex b or A: complex x)."""
+        b = np.asarray(b)
+        if np.iscomplexobj(b) and self._lu.U.dtype.kind != 'c':
+            return self._lu.solve(np.ascontiguousarray(b.real)) + \
+                1j * self._lu.solve(np.ascontiguousarray(b.imag))
+        return self._lu.solve(b.astype(self._lu.U.dtype, copy=False))
 
     def free(self):
         """Drop the factors."""
@@ -153,8 +233,9 @@ def orthogonality_residuals(k, m, phi, omega2, floor=None):
     equation residual). floor defaults to 1e-6 of the largest w^2 (rigid modes have w^2 ~ 0).
     """
     kp, mp = k @ phi, m @ phi
-    gm = phi.T @ mp
-    gk = phi.T @ kp
+    ph = phi.conj().T
+    gm = ph @ mp
+    gk = ph @ kp
     if floor is None:
         floor = 1e-6 * max(float(np.max(np.abs(omega2))), 1e-300)
     scale = np.maximum(np.abs(omega2), floor)
@@ -191,8 +272,8 @@ class _single_threaded_openblas:
 
 def _m_orthonormalise(x, m):
     """Return an M-orthonormal basis of the columns of x (rank-revealing, via eigh)."""
-    g = x.T @ (m @ x)
-    g = 0.5 * (g + g.T)
+    g = x.conj().T @ (m @ x)
+    g = 0.5 * (g + g.conj().T)
     w, v = np.linalg.eigh(g)
     keep = w > 1e-12 * w.max()
     return x @ (v[:, keep] / np.sqrt(w[keep]))
@@ -216,36 +297,40 @@ def block_krylov_modes(k, m, n_modes, solve, tol=1e-12, block=None, max_blocks=4
     n = k.shape[0]
     b = int(block or min(max(n_modes, 8), 24))
     rng = np.random.default_rng(seed)
-    x = solve(m @ rng.standard_normal((n, b)))
-    basis = np.empty((n, 0))
-    t = np.zeros((0, 0))
+    cplx = np.iscomplexobj(k.data) or np.iscomplexobj(m.data)
+    start = rng.standard_normal((n, b))
+    if cplx:
+        start = start + 1j * rng.standard_normal((n, b))
+    x = solve(m @ start)
+    basis = np.empty((n, 0), dtype=complex if cplx else float)
+    t = np.zeros((0, 0), dtype=basis.dtype)
     old = None
     for _ in range(max_blocks):
         for _pass in range(2):
             if basis.shape[1]:
-                x = x - basis @ (basis.T @ (m @ x))
+                x = x - basis @ (basis.conj().T @ (m @ x))
         x = _m_orthonormalise(x, m)
         if x.shape[1] == 0:
             break
         basis = np.hstack([basis, x])
         w_new = solve(m @ x)                                  # K^-1 M x
-        col = basis.T @ (m @ w_new)                           # (D, b)
+        col = basis.conj().T @ (m @ w_new)                    # (D, b)
         d, nb = basis.shape[1], x.shape[1]
-        grown = np.zeros((d, d))
+        grown = np.zeros((d, d), dtype=basis.dtype)
         grown[:d - nb, :d - nb] = t
         grown[:, d - nb:] = col
-        grown[d - nb:, :] = col.T
+        grown[d - nb:, :] = col.conj().T
         t = grown
         if d >= n_modes + b:
-            theta, y = np.linalg.eigh(0.5 * (t + t.T))
+            theta, y = np.linalg.eigh(0.5 * (t + t.conj().T))
             theta = theta[::-1][:n_modes + b // 2]
             if old is not None and np.all(np.abs(theta[:n_modes] - old[:n_modes])
                                           <= tol * np.abs(theta[:n_modes])):
                 y = y[:, ::-1][:, :n_modes + b // 2]
                 z = _m_orthonormalise(solve(m @ (basis @ y)), m)       # purify
                 z = _m_orthonormalise(z, m)
-                kz = z.T @ (k @ z)
-                w, v = np.linalg.eigh(0.5 * (kz + kz.T))
+                kz = z.conj().T @ (k @ z)
+                w, v = np.linalg.eigh(0.5 * (kz + kz.conj().T))
                 return w[:n_modes], z @ v[:, :n_modes]
             old = theta
         x = w_new
