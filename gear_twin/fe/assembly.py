@@ -357,6 +357,52 @@ def nodal_stress(nodes, elements, material, u, node_subset=None):
     return out[..., 0] if single else out
 
 
+def nodal_stress_operator(nodes, elements, material, node_subset):
+    """
+    The linear map of ``nodal_stress``: a CSR matrix G (6 k, 3 n) with G @ u = the averaged nodal
+    Voigt stresses at node_subset (k,), rows (node, component), for any number of columns u.
+
+    For many load cases (the cyclic ring's z copies x S unit loads) one sparse product replaces
+    the per-column element loop; ``nodal_stress`` is its independent second method (tests).
+    """
+    nodes = np.asarray(nodes, dtype=float)
+    elements = np.asarray(elements)
+    n = len(nodes)
+    order = element_order(elements)
+    nen = elements.shape[1]
+    node_subset = np.asarray(node_subset, dtype=np.int64)
+    k = node_subset.size
+    local = np.full(n, -1, dtype=np.int64)
+    local[node_subset] = np.arange(k)
+    sel = np.nonzero((local[elements] >= 0).any(axis=1))[0]
+    lam, mu = material.lame
+    _, dn = shape_functions(order, TET10_NODES_REF[:nen])
+    voigt = ((0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1))
+    count = np.zeros(k)
+    out = sp.csr_matrix((6 * k, 3 * n))
+    for start in range(0, sel.size, 4096):
+        es = elements[sel[start:start + 4096]]
+        ne = len(es)
+        grad, _ = _jacobian(nodes[es], dn)                      # (e, p, a, j)
+        coef = np.zeros((ne, nen, 6, nen, 3))
+        for c, (i0, j0) in enumerate(voigt):
+            coef[:, :, c, :, i0] += mu * grad[..., j0]
+            coef[:, :, c, :, j0] += mu * grad[..., i0]
+            if i0 == j0:
+                coef[:, :, c] += lam * grad
+        rows = local[es]                                        # (e, p)
+        keep = rows >= 0
+        r = (6 * rows[:, :, None, None, None] + np.arange(6)[None, None, :, None, None]
+             + np.zeros((1, 1, 1, nen, 3), dtype=np.int64))
+        cidx = (3 * es[:, None, None, :, None] + np.arange(3)[None, None, None, None, :]
+                + np.zeros((1, nen, 6, 1, 1), dtype=np.int64))
+        mask = np.broadcast_to(keep[:, :, None, None, None], coef.shape)
+        out = out + sp.csr_matrix((coef[mask], (r[mask], cidx[mask])), shape=(6 * k, 3 * n))
+        count += np.bincount(rows[keep], minlength=k)
+    scale = np.repeat(1.0 / np.maximum(count, 1.0), 6)
+    return (sp.diags(scale) @ out).tocsr()
+
+
 def von_mises(stress, axis=-1):
     """Return the von Mises stress (Pa) of Voigt stresses whose components lie on axis."""
     xx, yy, zz, yz, xz, xy = np.moveaxis(np.asarray(stress), axis, 0)
