@@ -359,8 +359,10 @@ def nodal_stress(nodes, elements, material, u, node_subset=None):
 
 def nodal_stress_operator(nodes, elements, material, node_subset):
     """
-    The linear map of ``nodal_stress``: a CSR matrix G (6 k, 3 n) with G @ u = the averaged nodal
-    Voigt stresses at node_subset (k,), rows (node, component), for any number of columns u.
+    Return the linear map of ``nodal_stress`` as a CSR matrix G (6 k, 3 n).
+
+    G @ u is the averaged nodal Voigt stresses at node_subset (k,), rows (node, component), for
+    any number of columns u.
 
     For many load cases (the cyclic ring's z copies x S unit loads) one sparse product replaces
     the per-column element loop; ``nodal_stress`` is its independent second method (tests).

@@ -279,11 +279,12 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
     ceil(n_modes / 2) complex modes (each a degenerate pair of standing waves) otherwise.
     unit_loads: (3 n_s, S) sector load vectors on the reference tooth (or None): solved with
     the same factorisation. solver: 'pardiso' or 'auto' (PARDISO when MKL loads), 'scipy'
-    (every harmonic gets its own SuperLU: the fallback without MKL). threshold: omega2 (rad^2/s^2) above which no mode is
-    wanted (e.g. the other gear's n-th mode). Every harmonic is factorised (the static loads
-    need all of them); the eigen solve of a harmonic whose lowest mode (a block Lanczos probe,
-    converged to 1e-8) lies above the n-th lowest kept so far by PROBE_MARGIN is skipped
-    (prune=False solves all): the cut only falls as modes are added. method: 'block' (the
+    (every harmonic gets its own SuperLU: the fallback without MKL). threshold: omega2
+    (rad^2/s^2) above which no mode is wanted (e.g. the other gear's n-th mode). Every harmonic is factorised (the static loads
+    need all of them); each harmonic's Lanczos keeps only the modes below the n-th lowest kept
+    so far (times 1 + PROBE_MARGIN), and stops once those and the first mode above that cut
+    have converged; a harmonic with none below is listed in skipped_harmonics (prune=False:
+    every harmonic's want modes): exact, the cut only falls as modes are added. method: 'block' (the
     only one; kept for the call signature of the full-ring path). threads: MKL threads for
     the factorisations (1: many small factorisations on a shared machine). Returns a
     GearCyclicResult with the n_modes lowest modes (fewer if threshold cuts them).
@@ -310,24 +311,24 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
                 ta = time.perf_counter()
                 fac, own = facs.factor(kk, real)
                 tb = time.perf_counter()
-                cut = _nth(cand, n_modes, threshold)
-                solved = None
-                if prune and np.isfinite(cut):
-                    # probe the lowest eigenvalue: a harmonic whose lowest mode lies above the
-                    # n-th lowest kept so far cannot contribute
-                    w1, _ = eigen.block_krylov_modes(kk, mm, 1, fac.solve, tol=1e-8, block=4)
-                    if w1[0] >= cut * (1.0 + PROBE_MARGIN):
-                        skipped.append(k)
-                        solved = False
-                if solved is None:
-                    w2, phi = eigen.block_krylov_modes(kk, mm, want, fac.solve, tol=1e-12)
+                cut = _nth(cand, n_modes, threshold) if prune else np.inf
+                # the modes below the n-th lowest kept so far (the cut only falls as modes are
+                # added), each converged to 1e-12, and the first one above the cut to 1e-8
+                # (none below it: the harmonic's eigen solve is skipped)
+                w2, phi = eigen.block_krylov_modes(
+                    kk, mm, want, fac.solve, tol=1e-12, block=min(max(want, 4), 12),
+                    cut=cut * (1.0 + PROBE_MARGIN) if np.isfinite(cut) else None)
+                if w2.size == 0:
+                    skipped.append(k)
+                else:
                     r_m, r_k, r_e = eigen.orthogonality_residuals(kk, mm, phi, w2)
                     res_m, res_k, res_e = max(res_m, r_m), max(res_k, r_k), max(res_e, r_e)
                     resid = max(r_m, r_k)
                     for i in range(w2.size):
                         u = ops.expand(k, phi[:, i].astype(complex))
                         if real:
-                            cand.append((w2[i], k, 0, _sign_fix(u * math.sqrt(1.0 / z)), resid))
+                            w = _sign_fix(u * math.sqrt(1.0 / z))
+                            cand.append((w2[i], k, 0, w, resid))
                             continue
                         th = _pair_phase(u, unit_loads)
                         wc = _sign_fix(np.exp(1j * th) * u * math.sqrt(2.0 / z))

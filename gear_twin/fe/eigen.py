@@ -28,7 +28,7 @@ class FactorisationError(RuntimeError):
 @functools.lru_cache(maxsize=1)
 def _mkl():
     """
-    The MKL PARDISO entry point, looked up once per process (or None when MKL does not load).
+    Return the MKL library and PARDISO entry point, looked up once (None without MKL).
 
     pypardiso's PyPardisoSolver searches the file system for libmkl_rt on every construction
     (a recursive glob of the environment: about 1.7 s each at the paper scale's many small
@@ -270,29 +270,41 @@ class _single_threaded_openblas:
         return False
 
 
-def _m_orthonormalise(x, m):
-    """Return an M-orthonormal basis of the columns of x (rank-revealing, via eigh)."""
-    g = x.conj().T @ (m @ x)
+def _m_orthonormalise(x, m, mx=None):
+    """
+    Return an M-orthonormal basis of the columns of x (rank-revealing, via eigh) and M times it.
+
+    mx: M @ x when already known (saves the sparse product).
+    """
+    mx = m @ x if mx is None else mx
+    g = x.conj().T @ mx
     g = 0.5 * (g + g.conj().T)
     w, v = np.linalg.eigh(g)
     keep = w > 1e-12 * w.max()
-    return x @ (v[:, keep] / np.sqrt(w[keep]))
+    tr = v[:, keep] / np.sqrt(w[keep])
+    return x @ tr, mx @ tr
 
 
 def block_krylov_modes(k, m, n_modes, solve, tol=1e-12, block=None, max_blocks=40,
-                       seed=12345):
+                       seed=12345, cut=None, cut_tol=1e-8):
     """
     Lowest modes of (K - w^2 M) phi = 0 by block shift-invert Lanczos with Rayleigh-Ritz.
 
-    k is the (shifted) stiffness K - shift M, solve its factorisation. The subspace grows by
-    one block solve(M X) per step (multiple right-hand sides: a sparse direct back-substitution
-    costs little more for 20 vectors than for one, being bound by reading the factor), fully
-    M-reorthogonalised (classical Gram-Schmidt twice). The projected operator
-    T = B^T M K^-1 M B comes from the same solves; its largest Ritz values are 1 / w^2. The
-    iteration stops when the n_modes Ritz values change by less than tol (relative) between
-    steps; the Ritz vectors then get one more inverse-iteration step (one block solve, which
-    removes the high-frequency round-off that dominates ||K phi - w^2 M phi||) and a final
-    Rayleigh-Ritz on that block. Returns (w^2 (n_modes,), phi (n, n_modes)), phi M-orthonormal.
+    k is the (shifted) stiffness K - shift M, solve its factorisation; real symmetric or complex
+    Hermitian K and M. The subspace grows by one block solve(M X) per step (multiple
+    right-hand sides: a sparse direct back-substitution costs little more for 20 vectors than
+    for one, being bound by reading the factor), fully M-reorthogonalised (classical
+    Gram-Schmidt twice, against the stored M B so that each step needs one sparse product
+    with M). The projected operator T = B^H M K^-1 M B comes from the same solves; its largest
+    Ritz values are 1 / w^2. The iteration stops when the n_modes Ritz values change by less
+    than tol (relative) between steps; the Ritz vectors then get one more inverse-iteration
+    step (one block solve, which removes the high-frequency round-off that dominates
+    ||K phi - w^2 M phi||) and a final Rayleigh-Ritz on that block.
+
+    cut (rad^2/s^2, optional): only the modes with w^2 <= cut are wanted (at most n_modes);
+    the iteration then stops once those Ritz values have converged to tol and the next one
+    (the first above the cut, which bounds what is left out) to cut_tol. Returns (w^2 (j,),
+    phi (n, j)), phi M-orthonormal, j = n_modes (fewer, possibly 0, with a cut).
     """
     n = k.shape[0]
     b = int(block or min(max(n_modes, 8), 24))
@@ -303,35 +315,49 @@ def block_krylov_modes(k, m, n_modes, solve, tol=1e-12, block=None, max_blocks=4
         start = start + 1j * rng.standard_normal((n, b))
     x = solve(m @ start)
     basis = np.empty((n, 0), dtype=complex if cplx else float)
+    mbasis = basis.copy()
     t = np.zeros((0, 0), dtype=basis.dtype)
     old = None
+    first = n_modes + b if cut is None else 2 * b
     for _ in range(max_blocks):
         for _pass in range(2):
             if basis.shape[1]:
-                x = x - basis @ (basis.conj().T @ (m @ x))
-        x = _m_orthonormalise(x, m)
+                x = x - basis @ (mbasis.conj().T @ x)
+        x, mx = _m_orthonormalise(x, m)
         if x.shape[1] == 0:
             break
         basis = np.hstack([basis, x])
-        w_new = solve(m @ x)                                  # K^-1 M x
-        col = basis.conj().T @ (m @ w_new)                    # (D, b)
+        mbasis = np.hstack([mbasis, mx])
+        w_new = solve(mx)                                     # K^-1 M x
+        col = mbasis.conj().T @ w_new                         # (D, b) = B^H M K^-1 M x
         d, nb = basis.shape[1], x.shape[1]
         grown = np.zeros((d, d), dtype=basis.dtype)
         grown[:d - nb, :d - nb] = t
         grown[:, d - nb:] = col
         grown[d - nb:, :] = col.conj().T
         t = grown
-        if d >= n_modes + b:
+        if d >= first:
             theta, y = np.linalg.eigh(0.5 * (t + t.conj().T))
-            theta = theta[::-1][:n_modes + b // 2]
-            if old is not None and np.all(np.abs(theta[:n_modes] - old[:n_modes])
-                                          <= tol * np.abs(theta[:n_modes])):
-                y = y[:, ::-1][:, :n_modes + b // 2]
-                z = _m_orthonormalise(solve(m @ (basis @ y)), m)       # purify
-                z = _m_orthonormalise(z, m)
+            theta, y = theta[::-1], y[:, ::-1]
+            if cut is None:
+                n_want, n_conv = n_modes, n_modes
+                tols = np.full(n_conv, tol)
+            else:
+                below = int(np.sum(1.0 / theta[:n_modes] <= cut))
+                n_want, n_conv = below, min(n_modes, below + 1)
+                tols = np.where(np.arange(n_conv) < below, tol, cut_tol)
+            if n_conv + b // 2 <= d and old is not None and old.size >= n_conv and np.all(
+                    np.abs(theta[:n_conv] - old[:n_conv]) <= tols * np.abs(theta[:n_conv])):
+                if n_want == 0:
+                    return np.zeros(0), np.zeros((n, 0), dtype=basis.dtype)
+                y = y[:, :n_conv + b // 2]
+                z, _ = _m_orthonormalise(solve(m @ (basis @ y)), m)       # purify
+                z, _ = _m_orthonormalise(z, m)
                 kz = z.conj().T @ (k @ z)
                 w, v = np.linalg.eigh(0.5 * (kz + kz.conj().T))
-                return w[:n_modes], z @ v[:, :n_modes]
+                if cut is not None:
+                    n_want = min(n_modes, int(np.sum(w[:n_conv] <= cut)))
+                return w[:n_want], z @ v[:, :n_want]
             old = theta
         x = w_new
     raise RuntimeError(f'block Lanczos: Ritz values not converged after {basis.shape[1]}'

@@ -522,6 +522,48 @@ def _radial_size_field(gmsh, volume, centre, r_in, r_out, size_out, size_in):
     return fr
 
 
+def gear_size_fields(gmsh, volume, gear, centre, root_radius, classes, sizes, teeth):
+    """
+    Add the element-size fields of one gear volume (one set-up for the pair and sector meshes).
+
+    ``sizes.tooth`` modules at the outline growing linearly to ``sizes.body`` at the bore (a
+    Restrict field on the volume, from 1.5 m below the root circle), and ``sizes.fine`` within
+    0.3 m of the fillet, flank and root surfaces of the given teeth (classes as
+    _classify_surfaces names them; teeth: tooth numbers, e.g. those in mesh), growing to the
+    tooth size at 2 m. Returns the field tags, to be combined by ``generate``.
+    """
+    m = gear.module
+    fields = [_radial_size_field(gmsh, volume, centre, gear.bore_radius, root_radius - 1.5 * m,
+                                 sizes.tooth * m, sizes.body * m)]
+    fine = [s for key, v in classes.items() if isinstance(key, tuple)
+            and key[0] in ('fillet', 'flank', 'root') and key[1] in teeth for s in v]
+    if fine and sizes.fine < sizes.tooth:
+        field = gmsh.model.mesh.field
+        ff = field.add('Distance')
+        field.setNumbers(ff, 'SurfacesList', fine)
+        field.setNumber(ff, 'Sampling', 20)
+        ftf = field.add('Threshold')
+        field.setNumber(ftf, 'InField', ff)
+        field.setNumber(ftf, 'SizeMin', sizes.fine * m)
+        field.setNumber(ftf, 'SizeMax', sizes.tooth * m)
+        field.setNumber(ftf, 'DistMin', 0.3 * m)
+        field.setNumber(ftf, 'DistMax', 2.0 * m)
+        field.setNumber(ftf, 'StopAtDistMax', 1)
+        fields.append(ftf)
+    return fields
+
+
+def generate(gmsh, fields, order, size_max):
+    """Mesh the model in 3D with the minimum of the size fields as background, then set order."""
+    fmin = gmsh.model.mesh.field.add('Min')
+    gmsh.model.mesh.field.setNumbers(fmin, 'FieldsList', list(fields))
+    gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
+    _set_common_options(gmsh, order, size_max)
+    gmsh.model.mesh.generate(3)
+    if order == 2:
+        gmsh.model.mesh.setOrder(2)
+
+
 def _tooth_contact_s(geom, gear_idx, angles, z, pitch_thickness, pitch_radius, base_radius,
                      alpha):
     """Position s on the line of action where each tooth's drive flank crosses it (m)."""
@@ -695,23 +737,8 @@ def mesh_gear_pair(gearset, preset='coarse', order=2, s_grid=None, n_contact=21,
                                      & (s_k < geom.path_of_contact + 0.6 * pb))[0].tolist())
             in_mesh.add(0)
             cl = classes[name]
-            fields_min.append(_radial_size_field(gmsh, built[name][0], centre, gear.bore_radius,
-                                                 gg.root_radius - 1.5 * m, sizes.tooth * m,
-                                                 sizes.body * m))
-            fine = [s for key, v in cl.items() if isinstance(key, tuple)
-                    and key[0] in ('fillet', 'flank', 'root') and key[1] in in_mesh for s in v]
-            if fine and sizes.fine < sizes.tooth:
-                ff = gmsh.model.mesh.field.add('Distance')
-                gmsh.model.mesh.field.setNumbers(ff, 'SurfacesList', fine)
-                gmsh.model.mesh.field.setNumber(ff, 'Sampling', 20)
-                ftf = gmsh.model.mesh.field.add('Threshold')
-                gmsh.model.mesh.field.setNumber(ftf, 'InField', ff)
-                gmsh.model.mesh.field.setNumber(ftf, 'SizeMin', sizes.fine * m)
-                gmsh.model.mesh.field.setNumber(ftf, 'SizeMax', sizes.tooth * m)
-                gmsh.model.mesh.field.setNumber(ftf, 'DistMin', 0.3 * m)
-                gmsh.model.mesh.field.setNumber(ftf, 'DistMax', 2.0 * m)
-                gmsh.model.mesh.field.setNumber(ftf, 'StopAtDistMax', 1)
-                fields_min.append(ftf)
+            fields_min.extend(gear_size_fields(gmsh, built[name][0], gear, centre,
+                                               gg.root_radius, cl, sizes, in_mesh))
             bore_h = (bore_sizes or {}).get(name)
             if bore_h is not None and cl.get('bore') and bore_h < sizes.body * m:
                 bf = gmsh.model.mesh.field.add('Distance')
@@ -730,13 +757,7 @@ def mesh_gear_pair(gearset, preset='coarse', order=2, s_grid=None, n_contact=21,
             h = {k: (sizes.fine if k in built[name][3] else sizes.tooth) * m
                  for k in range(gear.teeth)}
             _min_divisions(gmsh, classes[name], built[name][2], h, gear.face_width)
-        fmin = gmsh.model.mesh.field.add('Min')
-        gmsh.model.mesh.field.setNumbers(fmin, 'FieldsList', fields_min)
-        gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
-        _set_common_options(gmsh, order, sizes.body * m)
-        gmsh.model.mesh.generate(3)
-        if order == 2:
-            gmsh.model.mesh.setOrder(2)
+        generate(gmsh, fields_min, order, sizes.body * m)
         t_mesh = time.perf_counter() - t_start
         vb = {built[name][0]: placement[name][4] for name in gears}
         nodes, elements, body, sfaces, sbody, lookup, n_straight = _extract(gmsh, order, vb)
@@ -913,3 +934,19 @@ def mesh_annulus(r_in, r_out, thickness, size, order=2):
             'outer_edge': lambda x: np.abs(np.hypot(x[:, 0], x[:, 1]) - r_out) <= tol}
     return _simple_mesh('annulus', build, size, order, sets,
                         {'r_in': r_in, 'r_out': r_out, 'thickness': thickness})
+
+
+# ---------------------------------------------------------------------------------------------
+# Public names of the gmsh helpers that the periodic sector mesher (gear_twin.fe.sector) shares
+# with mesh_gear_pair (kept as aliases of the private names so that this file's body is not
+# renamed under parallel edits)
+
+Session = _Session
+classify_surfaces = _classify_surfaces
+min_divisions = _min_divisions
+extract = _extract
+surface_nodes = _surface_nodes
+contact_weights = _contact_weights
+rotate_2d = _rot
+polyline_centroid = _centroid
+arc_centroid = _arc_centroid

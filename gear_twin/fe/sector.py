@@ -100,10 +100,10 @@ def _build_sector(gmsh, gear, centre, angle0, size):
     def polar(r, a):
         return _rot2(np.array([[r * math.cos(a), r * math.sin(a)]]), angle0, centre)
 
-    coast_fil = fm._rot(tp.mirrored(tp.fillet), angle0, centre)
-    coast_flk = fm._rot(tp.mirrored(tp.flank), angle0, centre)
-    drive_flk = fm._rot(tp.flank[::-1], angle0, centre)
-    drive_fil = fm._rot(tp.fillet[::-1], angle0, centre)
+    coast_fil = fm.rotate_2d(tp.mirrored(tp.fillet), angle0, centre)
+    coast_flk = fm.rotate_2d(tp.mirrored(tp.flank), angle0, centre)
+    drive_flk = fm.rotate_2d(tp.flank[::-1], angle0, centre)
+    drive_fil = fm.rotate_2d(tp.fillet[::-1], angle0, centre)
     p_bl, = pts(polar(gear.bore_radius, -half))
     p_rl, = pts(polar(tp.root_radius, -half))
     p_cf = pts(coast_fil)
@@ -117,21 +117,21 @@ def _build_sector(gmsh, gear, centre, angle0, size):
     table.append(('cut', 0, 'left', None))
     curves.append(occ.addCircleArc(p_rl, c_tag, p_cf[0]))
     table.append(('root', 0, 'space',
-                  fm._arc_centroid(tp.root_radius, -half, -root_a, angle0, centre)))
+                  fm.arc_centroid(tp.root_radius, -half, -root_a, angle0, centre)))
     curves.append(occ.addSpline(p_cf))
-    table.append(('fillet', 0, 'coast', fm._centroid(coast_fil)))
+    table.append(('fillet', 0, 'coast', fm.polyline_centroid(coast_fil)))
     curves.append(occ.addSpline([p_cf[-1]] + p_ck))
-    table.append(('flank', 0, 'coast', fm._centroid(coast_flk)))
+    table.append(('flank', 0, 'coast', fm.polyline_centroid(coast_flk)))
     curves.append(occ.addCircleArc(p_ck[-1], c_tag, p_dk[0]))
     table.append(('tip', 0, 'tip',
-                  fm._arc_centroid(tp.tip_radius, -tip_a, tip_a, angle0, centre)))
+                  fm.arc_centroid(tp.tip_radius, -tip_a, tip_a, angle0, centre)))
     curves.append(occ.addSpline(p_dk))
-    table.append(('flank', 0, 'drive', fm._centroid(drive_flk)))
+    table.append(('flank', 0, 'drive', fm.polyline_centroid(drive_flk)))
     curves.append(occ.addSpline([p_dk[-1]] + p_df))
-    table.append(('fillet', 0, 'drive', fm._centroid(drive_fil)))
+    table.append(('fillet', 0, 'drive', fm.polyline_centroid(drive_fil)))
     curves.append(occ.addCircleArc(p_df[-1], c_tag, p_rr))
     table.append(('root', 0, 'space',
-                  fm._arc_centroid(tp.root_radius, root_a, half, angle0, centre)))
+                  fm.arc_centroid(tp.root_radius, root_a, half, angle0, centre)))
     curves.append(occ.addLine(p_rr, p_br))
     table.append(('cut', 0, 'right', None))
     curves.append(occ.addCircleArc(p_br, c_tag, p_bl))
@@ -168,7 +168,7 @@ def _find_bore(gmsh, classes, centre, bore_radius):
 
 
 def _rot2(points, angle, centre):
-    return fm._rot(points, angle, centre)
+    return fm.rotate_2d(points, angle, centre)
 
 
 def _cut_faces(gmsh, vol, centre, angle0, half, r_ref):
@@ -226,10 +226,10 @@ def mesh_gear_sector(gearset, which, preset='coarse', order=2, s_grid=None, n_co
     z = gear.teeth
     half = math.pi / z
     m = gear.module
-    with fm._Session(f'{which}_sector', threads) as gmsh:
+    with fm.Session(f'{which}_sector', threads) as gmsh:
         vol, table, tp = _build_sector(gmsh, gear, centre, angle0, sizes)
         gmsh.model.occ.synchronize()
-        classes = fm._classify_surfaces(gmsh, vol, gear, centre, table, tp)
+        classes = fm.classify_surfaces(gmsh, vol, gear, centre, table, tp)
         _find_bore(gmsh, classes, centre, gear.bore_radius)
         left_s, right_s = _cut_faces(gmsh, vol, centre, angle0, half, tp.tip_radius)
         if len(left_s) != len(right_s) or not left_s:
@@ -248,36 +248,14 @@ def mesh_gear_sector(gearset, which, preset='coarse', order=2, s_grid=None, n_co
         affine[:3, :3] = rz
         affine[:3, 3] = tvec
         gmsh.model.mesh.setPeriodic(2, right_s, left_s, affine.ravel().tolist())
-        fields = [fm._radial_size_field(gmsh, vol, centre, gear.bore_radius,
-                                        gg.root_radius - 1.5 * m, sizes.tooth * m,
-                                        sizes.body * m)]
-        fine = [s for key, v in classes.items() if isinstance(key, tuple)
-                and key[0] in ('fillet', 'flank', 'root') for s in v]
-        if fine and sizes.fine < sizes.tooth:
-            ff = gmsh.model.mesh.field.add('Distance')
-            gmsh.model.mesh.field.setNumbers(ff, 'SurfacesList', fine)
-            gmsh.model.mesh.field.setNumber(ff, 'Sampling', 20)
-            ftf = gmsh.model.mesh.field.add('Threshold')
-            gmsh.model.mesh.field.setNumber(ftf, 'InField', ff)
-            gmsh.model.mesh.field.setNumber(ftf, 'SizeMin', sizes.fine * m)
-            gmsh.model.mesh.field.setNumber(ftf, 'SizeMax', sizes.tooth * m)
-            gmsh.model.mesh.field.setNumber(ftf, 'DistMin', 0.3 * m)
-            gmsh.model.mesh.field.setNumber(ftf, 'DistMax', 2.0 * m)
-            gmsh.model.mesh.field.setNumber(ftf, 'StopAtDistMax', 1)
-            fields.append(ftf)
-        fm._min_divisions(gmsh, classes, tp, {0: sizes.fine * m}, gear.face_width)
-        fmin = gmsh.model.mesh.field.add('Min')
-        gmsh.model.mesh.field.setNumbers(fmin, 'FieldsList', fields)
-        gmsh.model.mesh.field.setAsBackgroundMesh(fmin)
-        fm._set_common_options(gmsh, order, sizes.body * m)
-        gmsh.model.mesh.generate(3)
-        if order == 2:
-            gmsh.model.mesh.setOrder(2)
+        fm.min_divisions(gmsh, classes, tp, {0: sizes.fine * m}, gear.face_width)
+        fm.generate(gmsh, fm.gear_size_fields(gmsh, vol, gear, centre, gg.root_radius, classes,
+                                              sizes, {0}), order, sizes.body * m)
         t_mesh = time.perf_counter() - t_start
-        nodes, elements, body, sfaces, sbody, lookup, n_straight = fm._extract(
+        nodes, elements, body, sfaces, sbody, lookup, n_straight = fm.extract(
             gmsh, order, {vol: bid})
-        left_nodes = fm._surface_nodes(gmsh, lookup, left_s)
-        right_nodes = fm._surface_nodes(gmsh, lookup, right_s)
+        left_nodes = fm.surface_nodes(gmsh, lookup, left_s)
+        right_nodes = fm.surface_nodes(gmsh, lookup, right_s)
         cut_faces = []
         ftype = 2 if order == 1 else 9
         npf = 3 if order == 1 else 6
@@ -285,7 +263,7 @@ def mesh_gear_sector(gearset, which, preset='coarse', order=2, s_grid=None, n_co
             f = lookup[np.asarray(gmsh.model.mesh.getElementsByType(ftype, s)[1],
                                   dtype=np.int64).reshape(-1, npf)]
             cut_faces.append(np.sort(f[:, :3], axis=1))
-        node_sets = {f'{which}_bore': fm._surface_nodes(gmsh, lookup, classes.get('bore', []))}
+        node_sets = {f'{which}_bore': fm.surface_nodes(gmsh, lookup, classes.get('bore', []))}
         unions = {'drive': [], 'coast': [], 'fillets': [], 'tip': [], 'root': []}
         ref_faces = None
         for key, surfs in classes.items():
@@ -295,19 +273,19 @@ def mesh_gear_sector(gearset, which, preset='coarse', order=2, s_grid=None, n_co
             if kind == 'flank':
                 unions[side].extend(surfs)
                 node_sets[f'{which}_tooth{k:03d}_{side}'] = \
-                    fm._surface_nodes(gmsh, lookup, surfs)
+                    fm.surface_nodes(gmsh, lookup, surfs)
                 if side == 'drive':
                     ref_faces = np.concatenate([
                         lookup[np.asarray(gmsh.model.mesh.getElementsByType(ftype, s)[1],
                                           dtype=np.int64).reshape(-1, npf)] for s in surfs])
             elif kind == 'fillet':
                 unions['fillets'].extend(surfs)
-                node_sets[f'{which}_tooth{k:03d}_fillet_{side}'] = fm._surface_nodes(
+                node_sets[f'{which}_tooth{k:03d}_fillet_{side}'] = fm.surface_nodes(
                     gmsh, lookup, surfs)
             else:
                 unions[kind].extend(surfs)
         for u, surfs in unions.items():
-            node_sets[f'{which}_{u}'] = fm._surface_nodes(gmsh, lookup, surfs)
+            node_sets[f'{which}_{u}'] = fm.surface_nodes(gmsh, lookup, surfs)
         gmsh_version = gmsh.__version__
     if ref_faces is None or node_sets[f'{which}_bore'].size == 0:
         raise RuntimeError(f'sector of the {which}: drive flank or bore not found')
@@ -328,15 +306,15 @@ def mesh_gear_sector(gearset, which, preset='coarse', order=2, s_grid=None, n_co
     radius = (geom.contact_radius_pinion(s_grid) if bid == 0
               else geom.contact_radius_wheel(s_grid))
     radius = np.clip(radius, tp.form_radius, gg.tip_radius)
-    cpoint[bid, :, :2] = fm._rot(prof.involute_flank(gear, radius), angle0, centre)
-    cnormal[bid, :, :2] = fm._rot(prof.flank_normal(gear, radius), angle0, (0.0, 0.0))
+    cpoint[bid, :, :2] = fm.rotate_2d(prof.involute_flank(gear, radius), angle0, centre)
+    cnormal[bid, :, :2] = fm.rotate_2d(prof.flank_normal(gear, radius), angle0, (0.0, 0.0))
     roll = np.sqrt(np.clip(radius ** 2 - gg.base_radius ** 2, 0.0, None))
     lo = math.sqrt(max(tp.form_radius ** 2 - gg.base_radius ** 2, 0.0))
     hi = math.sqrt(gg.tip_radius ** 2 - gg.base_radius ** 2)
     roll = np.clip(roll, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
     node_weights = {}
     for i in range(s_count):
-        idx, w = fm._contact_weights(nodes, ref_faces, gear, roll[i], gg.base_radius, centre)
+        idx, w = fm.contact_weights(nodes, ref_faces, gear, roll[i], gg.base_radius, centre)
         node_sets[f'{which}_contact{i:03d}'] = idx
         node_weights[f'{which}_contact{i:03d}'] = w
     tooth_s = fm.tooth_contact_positions(gearset, geom)
