@@ -251,3 +251,64 @@ def test_cyclic_basis_carries_what_the_viewer_reads(solved):
     for key in ('reference_contact_s', 'centre_distance', 'module'):
         assert mc[key] == pytest.approx(mf[key], rel=1e-12), key
     assert set(mc['form_radius']) == {'pinion', 'wheel'}
+
+
+def test_skipped_harmonics_have_no_mode_below_the_cut(solved):
+    # Sylvester's law of inertia as the independent check of the pruning: the number of
+    # negative pivots of the LDL^H factorisation of K_k - cut M_k is the number of eigenvalues
+    # of harmonic k below the cut (the highest kept frequency of the gear)
+    from gear_twin.fe import eigen
+    if not eigen.pardiso_available():
+        pytest.skip('MKL PARDISO (the indefinite Hermitian factorisation) not available')
+    for name in ('pinion', 'wheel'):
+        sec, res, ring, rmap = solved['parts'][name]
+        hm = cyclic.HarmonicMatrices(res.operators)
+        cut = float(res.modes.omega2[-1]) * (1.0 + 1e-6)
+        for k in res.operators.harmonics():
+            shifted = (hm.stiffness(k) - cut * hm.mass(k)).tocsr()
+            fac = eigen.factorise(shifted, 'pardiso', positive_definite=False)
+            _, negative = fac.inertia()
+            fac.free()
+            kept = int(np.sum(res.modes.nodal_diameter == k))
+            distinct = kept if res.operators.is_real(k) else kept // 2
+            # skipped harmonics keep no mode: they must have none below the cut
+            assert negative == distinct, (name, k, negative, distinct)
+        assert len(res.skipped_harmonics) > 0 or name == 'pinion'
+
+
+@pytest.fixture(scope='module')
+def viewer_set(tmp_path_factory):
+    """The viewer tests' 19/33 pair (b = 10 mm) with 4-node tetrahedra: cyclic and its rings."""
+    tmp = tmp_path_factory.mktemp('cyclic_viewer_set')
+    text = CONFIG.read_text()
+    for old, new in (('  teeth: 38', '  teeth: 19'), ('  teeth: 65', '  teeth: 33'),
+                     ('face_width: 0.020 ', 'face_width: 0.010 ')):
+        assert old in text, old
+        text = text.replace(old, new)
+    cfg = tmp / 'gearset.yaml'
+    cfg.write_text(text)
+    gearset = load_gearset(cfg)
+    cb, _, parts = build_cyclic_basis(gearset, 'coarse', 1, 4, keep=True)
+    pair, _ = pair_ring_mesh({name: parts[name][2] for name in parts})
+    fb, _ = build_basis(gearset, 'coarse', 1, 4, mesh=pair, quiet=True)
+    return cb, fb
+
+
+def test_stress_unit_fields_of_both_gears_equal_the_full_ring_node_for_node(viewer_set):
+    # the case where the wheel's hottest vertex of the cyclic basis lies on the coast fillet
+    # (test_viewer): the full ring of the same sectors has the same field at every surface
+    # vertex of both gears and every contact position, so the expansion (angles, tooth index,
+    # rotation sense of the wheel, shared cut-face vertices) is not the cause
+    cb, fb = viewer_set
+    np.testing.assert_array_equal(cb.surface_vertex_gear, fb.surface_vertex_gear)
+    np.testing.assert_allclose(cb.surface_vertices, fb.surface_vertices, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(cb.surface_triangles, fb.surface_triangles)
+    for g in (0, 1):
+        own = cb.surface_vertex_gear == g
+        vc = cb.surface_vm_unit[:, g][:, own].astype(float)
+        vf = fb.surface_vm_unit[:, g][:, own].astype(float)
+        assert vf.max() > 0.0
+        np.testing.assert_allclose(vc, vf, rtol=TOL, atol=TOL * vf.max(), err_msg=str(g))
+        assert np.all(cb.surface_vm_unit[:, 1 - g][:, own] == 0.0)   # the other gear's load
+        np.testing.assert_array_equal(np.argmax(vc, axis=1), np.argmax(vf, axis=1))
+    np.testing.assert_allclose(cb.frequencies, fb.frequencies, rtol=TOL)

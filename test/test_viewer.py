@@ -565,15 +565,22 @@ def test_real_basis_hot_spot_lands_on_the_contact_point(tmp_path, fe_basis):
     _hot_spot_on_the_contact_point(tmp_path, *fe_basis)
 
 
-@pytest.mark.xfail(strict=True, reason='known defect of the cyclic path (#18, open): the wheel'
-                   's expanded von Mises unit field peaks ~8 mm from A (the full-ring basis of'
-                   ' the same gear set passes); cyclic is opt-in until it is fixed')
 def test_cyclic_basis_hot_spot_lands_on_the_contact_point(tmp_path, fe_basis):
+    """
+    The same frame check with a cyclic-symmetry basis (10-node tetrahedra).
+
+    With 4-node tetrahedra the wheel's hottest vertex of the cyclic basis is its coast fillet
+    (compressive root, 66.8 kPa per N against 63.9 at the contact line of the sector's own
+    mesh, 8 mm from A): the coarse linear tetrahedra of a different mesh than the pair mesh's
+    tooth 0 (55.5 kPa there), not the expansion. The cyclic field equals the full ring of the
+    same sectors node for node (test_fe_cyclic), and 10-node or finer 4-node meshes put the
+    peak on A in both models; the contact peak itself is then the test of the frame.
+    """
     from gear_twin.precompute import main as precompute
     config, _ = fe_basis
     npz = tmp_path / 'cyclic.npz'
     assert precompute(['--config', str(config), '--out', str(npz), '--preset', 'coarse',
-                       '--order', '1', '--quiet', '--solution', 'cyclic']) == 0
+                       '--order', '2', '--quiet', '--solution', 'cyclic']) == 0
     _hot_spot_on_the_contact_point(tmp_path, config, npz)
 
 

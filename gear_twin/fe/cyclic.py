@@ -302,6 +302,7 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
     res_m = res_k = res_e = 0.0
     skipped = []
     n_pair = int(math.ceil(n_modes / 2))
+    last = n_modes
     with eigen.mkl_threads(threads):
         try:
             for k in ops.harmonics():
@@ -315,9 +316,11 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
                 # the modes below the n-th lowest kept so far (the cut only falls as modes are
                 # added), each converged to 1e-12, and the first one above the cut to 1e-8
                 # (none below it: the harmonic's eigen solve is skipped)
+                # block size: a little more than the previous harmonic kept (speed only)
                 w2, phi = eigen.block_krylov_modes(
-                    kk, mm, want, fac.solve, tol=1e-12, block=min(max(want, 4), 12),
+                    kk, mm, want, fac.solve, tol=1e-12, block=min(max(last + 2, 4), 12),
                     cut=cut * (1.0 + PROBE_MARGIN) if np.isfinite(cut) else None)
+                last = w2.size
                 if w2.size == 0:
                     skipped.append(k)
                 else:
