@@ -34,6 +34,27 @@ import numpy as np
 GEARS = ('pinion', 'wheel')
 
 
+def cyclic_blank_problem(gearset):
+    """
+    Return why a gear of gearset is not one tooth sector repeated z times, or None if both are.
+
+    Every blank the meshes build today is (plain, or an axisymmetric web recess on both faces);
+    an axially offset web or a hub wider or narrower than the face width is meshed by the full
+    ring only (the sector's web cut is symmetric). The precompute then falls back to the full
+    ring.
+    """
+    for name in GEARS:
+        web = getattr(gearset, name).web
+        if web is None:
+            continue
+        if getattr(web, 'offset', 0.0) != 0.0:
+            return f'{name}.web.offset = {web.offset} m (the sector mesh needs a centred web)'
+        hub = getattr(web, 'hub_width', None)
+        if hub is not None and abs(hub - getattr(gearset, name).face_width) > 1e-12:
+            return f'{name}.web.hub_width = {hub} m (the sector mesh needs the face width)'
+    return None
+
+
 def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='auto',
                        n_contact=21, config_path='<yaml>', method='arpack', keep=False):
     """

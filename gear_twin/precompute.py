@@ -278,11 +278,11 @@ def main(argv=None):
                     help='sparse factorisation: pardiso (MKL) or scipy (SuperLU); default'
                          ' pardiso for the full rings, by sector size for cyclic')
     ap.add_argument('--solution', default=None, choices=('cyclic', 'full'),
-                    help='full: the whole rings (default: the reference; also the fallback for'
-                         ' blanks that are not cyclically symmetric); cyclic: one tooth sector'
-                         ' per gear and harmonic index (not yet faster at the paper scale, see'
-                         ' README). Without it, a file with the same fe hash is up to date'
-                         ' however it was solved')
+                    help='cyclic (default): one tooth sector per gear and harmonic index;'
+                         ' full: the whole rings (the reference, and the fallback, taken'
+                         ' automatically, for blanks that are not cyclically symmetric).'
+                         ' Without it, a file with the same fe hash is up to date however it'
+                         ' was solved')
     ap.add_argument('--export-dir', default=None,
                     help='also write the FE model as .inp, .bdf and .msh to this directory')
     ap.add_argument('--force', action='store_true', help='recompute even if --out is current')
@@ -328,7 +328,12 @@ def main(argv=None):
                 return 0
             print(f'{out}: fe hash {old.config_hash} != {want}, rebuilding', file=sys.stderr)
     mesh = None
-    args.solution = args.solution or 'full'
+    if args.solution is None:
+        from gear_twin.cyclic_precompute import cyclic_blank_problem
+        why = cyclic_blank_problem(gearset)
+        if why is not None:
+            print(f'gear_twin_precompute: full-ring solve: {why}', file=sys.stderr)
+        args.solution = 'full' if why else 'cyclic'
     try:
         if args.solution == 'cyclic':
             from gear_twin.cyclic_precompute import build_cyclic_basis

@@ -512,7 +512,7 @@ def test_message_stamps_timeline(tmp_path, gearset):
 @pytest.fixture(scope='module')
 def fe_basis(tmp_path_factory):
     """
-    Build a real coarse FE basis with gear_twin_precompute (4-node tets, 4 modes, ~3 s).
+    Build a real coarse full-ring FE basis with gear_twin_precompute (4-node tets, 4 modes, ~3 s).
 
     A smaller pair than the paper's (19/33 teeth, b = 10 mm, same module and material) keeps the
     mesh small; what is tested is the frame shared by the FE mesh and the viewer.
@@ -528,7 +528,7 @@ def fe_basis(tmp_path_factory):
     config.write_text(text)
     out = tmp / 'basis.npz'
     assert precompute(['--config', str(config), '--out', str(out), '--preset', 'coarse',
-                       '--order', '1', '--quiet']) == 0
+                       '--order', '1', '--quiet', '--solution', 'full']) == 0
     return config, out
 
 
