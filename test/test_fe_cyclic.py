@@ -279,7 +279,7 @@ def test_skipped_harmonics_have_no_mode_below_the_cut(solved):
 
 @pytest.fixture(scope='module')
 def viewer_set(tmp_path_factory):
-    """The viewer tests' 19/33 pair (b = 10 mm) with 4-node tetrahedra: cyclic and its rings."""
+    """Solve the viewer tests' 19/33 pair (b = 10 mm), 4-node tetrahedra: cyclic, its rings."""
     tmp = tmp_path_factory.mktemp('cyclic_viewer_set')
     text = CONFIG.read_text()
     for old, new in (('  teeth: 38', '  teeth: 19'), ('  teeth: 65', '  teeth: 33'),

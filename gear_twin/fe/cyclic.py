@@ -45,7 +45,7 @@ import numpy as np
 import scipy.sparse as sp
 
 WAVES = ('single', 'cos', 'sin')
-PROBE_MARGIN = 1e-3     # a harmonic is skipped when its probed lowest mode is this far above
+PROBE_MARGIN = 1e-3     # modes up to this far above the cut are solved (converged) too
 
 
 @dataclass(frozen=True)
@@ -280,13 +280,14 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
     unit_loads: (3 n_s, S) sector load vectors on the reference tooth (or None): solved with
     the same factorisation. solver: 'pardiso' or 'auto' (PARDISO when MKL loads), 'scipy'
     (every harmonic gets its own SuperLU: the fallback without MKL). threshold: omega2
-    (rad^2/s^2) above which no mode is wanted (e.g. the other gear's n-th mode). Every harmonic is factorised (the static loads
-    need all of them); each harmonic's Lanczos keeps only the modes below the n-th lowest kept
-    so far (times 1 + PROBE_MARGIN), and stops once those and the first mode above that cut
-    have converged; a harmonic with none below is listed in skipped_harmonics (prune=False:
-    every harmonic's want modes): exact, the cut only falls as modes are added. method: 'block' (the
-    only one; kept for the call signature of the full-ring path). threads: MKL threads for
-    the factorisations (1: many small factorisations on a shared machine). Returns a
+    (rad^2/s^2) above which no mode is wanted (e.g. the other gear's n-th mode). Every
+    harmonic is factorised (the static loads need all of them); each harmonic's Lanczos keeps
+    only the modes below the n-th lowest kept so far (times 1 + PROBE_MARGIN), and stops once
+    those and the first mode above that cut have converged; a harmonic with none below is
+    listed in skipped_harmonics (prune=False: every harmonic's want modes): exact, the cut
+    only falls as modes are added. method: 'block' (the only one; kept for the call
+    signature of the full-ring path). threads: MKL threads for the factorisations (1: many
+    small factorisations on a shared machine). Returns a
     GearCyclicResult with the n_modes lowest modes (fewer if threshold cuts them).
     """
     t0 = time.perf_counter()
