@@ -17,19 +17,16 @@ from gear_twin.model.dynamics import build_model, characteristic_roots
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
 from gear_twin.model.settling import decay_rate, settling_steps, settling_time, SETTLING_TOLERANCE
-from gear_twin.ros.node import FLAGS, QUANTITIES, STATS, TwinNode
+from gear_twin.ros.node import TwinNode
 from gear_twin.twin.inputs import InputConfig, InputSync, limits_from_gearset
 from gear_twin.twin.twin import Twin
+from gear_twin.twin.windows import FLAGS, QUANTITIES, STATS
 from geometry_msgs.msg import TwistStamped, WrenchStamped
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
+from test_node import Ros, twist, wrench
 import yaml
 
 DOMAIN = 177
@@ -173,65 +170,13 @@ def test_start_transient_is_below_the_tolerance_after_the_settling_time(gearset)
 
 # --- the node ---------------------------------------------------------------------------------
 
-class Ros:
-    def __init__(self):
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.helper = rclpy.create_node('loss_helper', context=self.context)
-        self.executor.add_node(self.helper)
-        self.nodes = [self.helper]
-
-    def twin(self, ns, **params):
-        node = TwinNode(context=self.context, namespace=ns,
-                        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def spin_until(self, predicate, timeout=30.0):
-        future = Future()
-        timer = self.helper.create_timer(
-            0.005, lambda: predicate() and not future.done() and future.set_result(True))
-        try:
-            self.executor.spin_until_future_complete(future, timeout_sec=timeout)
-        finally:
-            self.helper.destroy_timer(timer)
-        return future.done()
-
-    def spin_for(self, seconds):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def close(self):
-        for n in self.nodes:
-            n.destroy_node()
-        self.executor.shutdown()
-        rclpy.shutdown(context=self.context)
-
-
 @pytest.fixture
 def ros():
-    r = Ros()
+    r = Ros(domain=DOMAIN)            # test_node's helper, on this module's own domain
     try:
         yield r
     finally:
         r.close()
-
-
-def wrench(stamp, torque):
-    m = WrenchStamped()
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-    m.wrench.torque.z = float(torque)
-    return m
-
-
-def twist(stamp, speed):
-    m = TwistStamped()
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp), 1_000_000_000)
-    m.twist.angular.z = float(speed)
-    return m
 
 
 class Outputs:
