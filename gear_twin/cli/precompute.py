@@ -26,8 +26,8 @@ def main(argv=None):
     ap.add_argument('--modes', type=int, default=None,
                     help='number of modes (default model.n_modes of the config)')
     ap.add_argument('--solver', default=None, choices=eigen.SOLVERS,
-                    help='sparse factorisation: pardiso (MKL) or scipy (SuperLU); default'
-                         ' pardiso for the full rings, by sector size for cyclic')
+                    help='sparse factorisation: pardiso (MKL, default; complex Hermitian for'
+                         ' the cyclic harmonics) or scipy (SuperLU, the fallback without MKL)')
     ap.add_argument('--solution', default=None, choices=('cyclic', 'full'),
                     help='cyclic (default): one tooth sector per gear and harmonic index;'
                          ' full: the whole rings (the reference, and the fallback, taken'
