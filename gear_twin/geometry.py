@@ -120,7 +120,8 @@ def _blank_mass_properties(gear, geom_radii, density):
     """
     Mass (kg) and polar inertia (kg m^2) of a gear blank with its teeth.
 
-    Rim + body: annulus bore..root at full face width, minus a web recess if any. Teeth: z times
+    Rim + body: annulus bore..root at full face width, minus a web recess if any, plus (minus)
+    the hub standing proud of (recessed into) the faces. Teeth: z times
     the integral over the tooth of r^2 dA, using the involute tooth thickness above the base
     circle and the base-circle thickness below it (the fillet region), integrated numerically.
     """
@@ -131,9 +132,12 @@ def _blank_mass_properties(gear, geom_radii, density):
     inertia = density * b * 0.5 * math.pi * (r_f ** 4 - r_bore ** 4)
     if gear.web is not None:
         w = gear.web
-        recess = b - w.thickness
+        recess = b - w.thickness          # both faces together, whatever the web offset
         mass -= density * recess * math.pi * (w.rim_radius ** 2 - w.hub_radius ** 2)
         inertia -= density * recess * 0.5 * math.pi * (w.rim_radius ** 4 - w.hub_radius ** 4)
+        proud = gear.hub_width - b        # hub wider (> 0) or narrower (< 0) than the rim
+        mass += density * proud * math.pi * (w.hub_radius ** 2 - r_bore ** 2)
+        inertia += density * proud * 0.5 * math.pi * (w.hub_radius ** 4 - r_bore ** 4)
     r = np.linspace(r_f, r_a, 2001)
     s = thickness_at(np.maximum(r, r_b))
     s = np.clip(s, 0.0, None)

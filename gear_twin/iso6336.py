@@ -12,6 +12,7 @@ Implemented (SI units inside; the standard's N/mm^2 and N/(mm um) appear only in
   fillet). Method B places the load at the outer point of single pair contact, for which the
   contact ratio factor is Y_eps = 1; the load-at-tip variant (Y_Fa, Y_Sa, Y_eps = 0.25 +
   0.75 / eps_alpha, DIN 3990 method C) is reported beside it as a cross-check. Y_beta = 1 (spur).
+  Rim thickness factor Y_B of a rim + web blank (``Gear.rim_factor``; 1 for solid blanks).
 - Life factors Z_NT, Y_NT for case-hardened steel, permissible stresses and safety factors.
 
 Stated simplifications: K_Hbeta, K_Fbeta, K_Halpha, K_Falpha are inputs (default 1; K_Fbeta =
@@ -483,8 +484,11 @@ def rate_gearset(gearset, power=None, speed=None, accuracy_grade=6, life_cycles=
     ft = [form_factors(g, 2.0 * gg.tip_radius)
           for g, gg in zip((p, w), (geom.pinion, geom.wheel))]
     y_eps_tip = 0.25 + 0.75 / geom.contact_ratio
-    sigma_f0 = tuple(f_t / (b * p.module) * f.y_f * f.y_s for f in fb)
-    sigma_f0_tip = tuple(f_t / (b * p.module) * f.y_f * f.y_s * y_eps_tip for f in ft)
+    # Y_B: ISO 6336-3 rim thickness factor (1 for solid blanks and rims s_R >= 1.2 h_t)
+    sigma_f0 = tuple(f_t / (b * p.module) * f.y_f * f.y_s * g.rim_factor
+                     for f, g in zip(fb, (p, w)))
+    sigma_f0_tip = tuple(f_t / (b * p.module) * f.y_f * f.y_s * y_eps_tip * g.rim_factor
+                         for f, g in zip(ft, (p, w)))
     kf = k_a * k_v * k_f_beta * k_f_alpha
     sigma_f = tuple(s * kf for s in sigma_f0)
     y_nt = tuple(life_factor_root(n, optimum) for n in cycles)

@@ -48,7 +48,8 @@ UNITS = {
     'teeth': 'teeth', 'module': 'm', 'face_width': 'm', 'bore_radius': 'm',
     'pressure_angle': 'rad', 'profile_shift': '-', 'addendum_coefficient': '-',
     'dedendum_coefficient': '-', 'root_fillet_coefficient': '-', 'extra_inertia': 'kg m^2',
-    'hub_radius': 'm', 'rim_radius': 'm', 'thickness': 'm', 'youngs_modulus': 'Pa',
+    'hub_radius': 'm', 'rim_radius': 'm', 'thickness': 'm', 'offset': 'm', 'hub_width': 'm',
+    'youngs_modulus': 'Pa',
     'poisson_ratio': '-', 'density': 'kg/m^3', 'sigma_h_lim': 'Pa', 'sigma_f_lim': 'Pa',
     'fatigue_exponent_f': '-', 'mesh_damping_ratio': '-', 'mesh_damping_coefficient': 'N s/m',
     'modal_damping_ratio': '-', 'internal_rate': 'Hz', 'backlash': 'm',
@@ -123,16 +124,31 @@ class Material:
 
 @dataclass(frozen=True)
 class Web:
-    """Optional recessed web between hub and rim (both sides symmetric)."""
+    """
+    Optional rim + web + hub blank: a web between hub and rim, recessed on both faces.
 
-    hub_radius: float       # outer radius of the hub, full face width (m)
+    The rim (rim_radius .. teeth) has the full face width b. The web (hub_radius .. rim_radius)
+    has the axial thickness ``thickness``, its mid-plane at z = ``offset`` from the gear's
+    mid-plane (0: symmetric recesses of depth (b - thickness) / 2). The hub (bore ..
+    hub_radius) has the axial width ``hub_width`` (default b), symmetric about the gear's
+    mid-plane: wider than b it stands proud of both faces, narrower it is recessed. The rim
+    thickness under the root circle s_R = r_f - rim_radius must be at least 0.5 h_t (the
+    lower end of the ISO 6336-3 rim factor Y_B; ``Gear`` checks it with the tooth depth h_t).
+    """
+
+    hub_radius: float       # outer radius of the hub (m)
     rim_radius: float       # inner radius of the rim, full face width (m)
     thickness: float        # axial thickness of the web (m)
+    offset: float = 0.0     # axial offset of the web mid-plane from the gear mid-plane (m)
+    hub_width: Optional[float] = None   # axial width of the hub (m); None: the face width
 
     def __post_init__(self):
         _check('web.hub_radius', self.hub_radius, 0.0, None, low_open=True)
         _check('web.rim_radius', self.rim_radius, self.hub_radius, None, low_open=True)
         _check('web.thickness', self.thickness, 0.0, None, low_open=True)
+        _check('web.offset', self.offset, -1.0, 1.0)
+        if self.hub_width is not None:
+            _check('web.hub_width', self.hub_width, 0.0, None, low_open=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,16 +315,79 @@ class Gear:
                 f' (radius {r_root * 1e3:g} mm), allowed range'
                 f' (0, {r_root - 1.5 * self.module:g}) m')
         if self.web is not None:
-            if self.web.hub_radius <= self.bore_radius:
-                raise ConfigError(f'web.hub_radius = {self.web.hub_radius!r}: allowed range'
-                                  f' ({self.bore_radius:g}, rim_radius) m')
-            if self.web.rim_radius >= r_root - self.module:
-                raise ConfigError(f'web.rim_radius = {self.web.rim_radius!r}: allowed range'
-                                  f' (hub_radius, {r_root - self.module:g}) m (a rim of at'
-                                  f' least 1 module under the root circle)')
-            if self.web.thickness > self.face_width:
-                raise ConfigError(f'web.thickness = {self.web.thickness!r}: allowed range'
-                                  f' (0, {self.face_width:g}] m')
+            self._check_web(r_root)
+
+    def _check_web(self, r_root):
+        """Validate the rim + web + hub blank against this gear's radii and face width (m)."""
+        w, b = self.web, self.face_width
+        fix = "change it in the gear's web mapping (or drop web: for a solid blank)"
+        if w.hub_radius <= self.bore_radius:
+            raise ConfigError(f'web.hub_radius = {w.hub_radius!r}: allowed range'
+                              f' ({self.bore_radius:g}, rim_radius) m (above the bore); {fix}')
+        s_min = self.rim_thickness_min
+        if w.rim_radius > r_root - s_min:
+            h_t = self.tooth_depth
+            raise ConfigError(
+                f'web.rim_radius = {w.rim_radius!r}: allowed range (hub_radius,'
+                f' {r_root - s_min:g}] m: the rim under the root circle (radius {r_root:g} m)'
+                f' would be s_R = {r_root - w.rim_radius:.4g} m, below the ISO 6336-3 limit'
+                f' s_R >= 0.5 h_t = {0.5 * h_t:.4g} m (tooth depth h_t = {h_t:.4g} m, and at'
+                f' least 1 module); {fix}')
+        if w.thickness > b:
+            raise ConfigError(f'web.thickness = {w.thickness!r}: allowed range'
+                              f' (0, {b:g}] m (at most the face width); {fix}')
+        lim = 0.5 * (b - w.thickness)
+        if abs(w.offset) > lim * (1 + 1e-12):
+            raise ConfigError(f'web.offset = {w.offset!r}: allowed range [{-lim:g}, {lim:g}] m'
+                              f' (the web of thickness {w.thickness:g} m inside the face width'
+                              f' {b:g} m); {fix}')
+        if w.hub_width is not None:
+            lo = w.thickness + 2.0 * abs(w.offset)
+            if not (lo * (1 - 1e-12) <= w.hub_width <= 4.0 * b):
+                raise ConfigError(f'web.hub_width = {w.hub_width!r}: allowed range [{lo:g},'
+                                  f' {4.0 * b:g}] m (the hub holds the web: at least'
+                                  f' thickness + 2 |offset|; at most 4 face widths); {fix}')
+
+    @property
+    def root_radius(self):
+        """Root-circle radius r_f (m)."""
+        return 0.5 * self.teeth * self.module - self.module * (
+            self.dedendum_coefficient - self.profile_shift)
+
+    @property
+    def tooth_depth(self):
+        """Tooth depth h_t = (h_aP* + h_fP*) m (m), tip to root circle."""
+        return self.module * (self.addendum_coefficient + self.dedendum_coefficient)
+
+    @property
+    def rim_thickness_min(self):
+        """Smallest rim under the root circle (m): max(0.5 h_t (ISO 6336-3 Y_B), 1 module)."""
+        return max(0.5 * self.tooth_depth, self.module)
+
+    @property
+    def rim_thickness(self):
+        """Rim thickness under the root circle s_R (m); None for a solid blank."""
+        return None if self.web is None else self.root_radius - self.web.rim_radius
+
+    @property
+    def hub_width(self):
+        """Axial width of the hub (m): the web's hub_width, else the face width."""
+        if self.web is None or self.web.hub_width is None:
+            return self.face_width
+        return self.web.hub_width
+
+    @property
+    def rim_factor(self):
+        """
+        ISO 6336-3 rim thickness factor Y_B (-) of an external gear.
+
+        1 for s_R / h_t >= 1.2 (and for a solid blank); 1.6 ln(2.242 h_t / s_R) for
+        0.5 < s_R / h_t < 1.2 (thinner rims are refused on construction).
+        """
+        s_r = self.rim_thickness
+        if s_r is None or s_r >= 1.2 * self.tooth_depth:
+            return 1.0
+        return 1.6 * math.log(2.242 * self.tooth_depth / s_r)
 
 
 @dataclass(frozen=True)

@@ -377,7 +377,7 @@ def body_torsion_compliance(gear, gg, material):
         rings = [(gear.bore_radius, r_f, gear.face_width)]
     else:
         w = gear.web
-        rings = [(gear.bore_radius, w.hub_radius, gear.face_width),
+        rings = [(gear.bore_radius, w.hub_radius, gear.hub_width),
                  (w.hub_radius, w.rim_radius, w.thickness),
                  (w.rim_radius, r_f, gear.face_width)]
     acc = sum((1.0 / a ** 2 - 1.0 / b ** 2) / t for a, b, t in rings)

@@ -7,12 +7,14 @@ of gear_twin runs without it.
 
 Geometry and placement
     Each gear is the rack-generated outline of ``gear_twin.fe.profile`` (exact involute flanks,
-    trochoidal root fillets, tip and root circles) with its bore, and, when ``gear.web`` is set, a
-    recess of depth (b - web.thickness) / 2 on both faces between web.hub_radius and
-    web.rim_radius. The outline is extruded along z over z in [-b/2, b/2] (mid-plane z = 0) and
-    meshed as a true 3D solid. The pinion centre is at the origin, the wheel centre at (a, 0, 0)
-    with a the working centre distance. Pinion tooth k is centred at angle 2 pi k / z1; wheel
-    tooth k at angle pi - pi / z2 + 2 pi k / z2 about the wheel centre, so that pinion tooth 0
+    trochoidal root fillets, tip and root circles) with its bore, extruded along z over
+    z in [-b/2, b/2] (mid-plane z = 0) and meshed as a true 3D solid. When ``gear.web`` is set
+    the blank is a rim + web + hub (``blank_regions``): the web recesses between
+    web.hub_radius and web.rim_radius (the web of thickness t at z = web.offset) and the hub
+    (bore..hub_radius) of width web.hub_width recessed or standing proud of the faces, cut and
+    fused by OCC into one volume (a conformal mesh). The pinion centre is at the origin, the
+    wheel centre at (a, 0, 0) with a the working centre distance. Pinion tooth k is centred
+    at angle 2 pi k / z1; wheel tooth k at angle pi - pi / z2 + 2 pi k / z2 about the wheel centre, so that pinion tooth 0
     sits centred on the line of centres inside a wheel space (zero backlash at the working
     centre distance; a larger given centre distance splits the backlash equally on both
     flanks). The pinion drives counter-clockwise (+z), the wheel turns clockwise; the line of
@@ -433,18 +435,69 @@ def _build_gear(gmsh, gear, centre, angle0, size):
     surf = occ.addPlaneSurface([outer, bore])
     out = occ.extrude([(2, surf)], 0.0, 0.0, b)
     vol = [t for d, t in out if d == 3][0]
-    if gear.web is not None and gear.web.thickness < b:
-        w = gear.web
-        depth = 0.5 * (b - w.thickness)
-        tools = []
-        for z0 in (-0.5 * b, 0.5 * b - depth):
-            c_out = occ.addCylinder(centre[0], centre[1], z0, 0.0, 0.0, depth, w.rim_radius)
-            c_in = occ.addCylinder(centre[0], centre[1], z0, 0.0, 0.0, depth, w.hub_radius)
-            ring, _ = occ.cut([(3, c_out)], [(3, c_in)])
-            tools.extend(ring)
+    vol = blank_solid(gmsh, vol, gear, centre)
+    return vol, table, tp
+
+
+def _ring(occ, centre, r_in, r_out, z0, z1):
+    """Add the annular solid r_in <= r <= r_out, z0 <= z <= z1 about centre; return its dimtags."""
+    c_out = occ.addCylinder(centre[0], centre[1], z0, 0.0, 0.0, z1 - z0, r_out)
+    c_in = occ.addCylinder(centre[0], centre[1], z0, 0.0, 0.0, z1 - z0, r_in)
+    ring, _ = occ.cut([(3, c_out)], [(3, c_in)])
+    return ring
+
+
+def blank_regions(gear):
+    """
+    Return the rim + web + hub blank as rings to cut from / add to the full-width gear (m).
+
+    Returns (cut, add): lists of (r_in, r_out, z0, z1) with z about the gear's mid-plane. cut:
+    the web recesses on both faces (hub_radius..rim_radius, depths b/2 - (offset + t/2) and
+    (offset - t/2) + b/2) and, for a hub narrower than b, the hub recesses (bore..hub_radius);
+    add: the hub standing proud of both faces when it is wider than b. Empty for a solid blank.
+    """
+    if gear.web is None:
+        return [], []
+    w, b = gear.web, gear.face_width
+    tol = 1e-9 * b
+    cut, add = [], []
+    top, bottom = w.offset + 0.5 * w.thickness, w.offset - 0.5 * w.thickness
+    if 0.5 * b - top > tol:
+        cut.append((w.hub_radius, w.rim_radius, top, 0.5 * b))
+    if bottom + 0.5 * b > tol:
+        cut.append((w.hub_radius, w.rim_radius, -0.5 * b, bottom))
+    hw = gear.hub_width
+    if b - hw > tol:
+        cut.append((gear.bore_radius, w.hub_radius, 0.5 * hw, 0.5 * b))
+        cut.append((gear.bore_radius, w.hub_radius, -0.5 * b, -0.5 * hw))
+    elif hw - b > tol:
+        add.append((gear.bore_radius, w.hub_radius, 0.5 * b, 0.5 * hw))
+        add.append((gear.bore_radius, w.hub_radius, -0.5 * hw, -0.5 * b))
+    return cut, add
+
+
+def blank_solid(gmsh, vol, gear, centre):
+    """
+    Turn the full-width gear volume vol into its rim + web + hub blank (``blank_regions``).
+
+    OCC boolean cut of the recesses and fuse of a proud hub: one volume, so the tetrahedral
+    mesh is conformal across rim, web and hub. Returns the new volume tag.
+    """
+    cut, add = blank_regions(gear)
+    occ = gmsh.model.occ
+    if cut:
+        tools = [t for r in cut for t in _ring(occ, centre, *r)]
         res, _ = occ.cut([(3, vol)], tools)
         vol = [t for d, t in res if d == 3][0]
-    return vol, table, tp
+    if add:
+        tools = [t for r in add for t in _ring(occ, centre, *r)]
+        res, _ = occ.fuse([(3, vol)], tools)
+        vols = [t for d, t in res if d == 3]
+        if len(vols) != 1:
+            raise RuntimeError(f'mesh: fusing the hub of the {gear.teeth}-tooth gear gave'
+                               f' {len(vols)} volumes, expected 1')
+        vol = vols[0]
+    return vol
 
 
 def _classify_surfaces(gmsh, vol, gear, centre, table, tp):

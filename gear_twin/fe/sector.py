@@ -140,6 +140,9 @@ def _build_sector(gmsh, gear, centre, angle0, size):
     surf = occ.addPlaneSurface([loop])
     out = occ.extrude([(2, surf)], 0.0, 0.0, b)
     vol = [t for d, t in out if d == 3][0]
+    if gear.web is not None and (gear.web.offset != 0.0 or gear.hub_width != b):
+        raise ValueError(f'sector of the {gear.teeth}-tooth gear: a web offset or a hub width'
+                         ' other than the face width is meshed by fe.mesh only (full ring)')
     if gear.web is not None and gear.web.thickness < b:
         w = gear.web
         depth = 0.5 * (b - w.thickness)
