@@ -35,6 +35,7 @@ setup(
             'gear_twin_demo = gear_twin.demo:main',
             'gear_twin_bag = gear_twin.bagtool:main',
             'gear_twin_fleet = gear_twin.cli.fleet:main',
+            'gear_twin_calibrate = gear_twin.cli.calibrate:main',
         ],
     },
 )

@@ -251,10 +251,13 @@ def classify_modes(nodes, node_gear, weights, shapes, omega2, centres, teeth, n_
         tot = np.sum(w * (ur ** 2 + ut ** 2 + uz ** 2))
         axial = float(np.sum(w * uz ** 2) / tot)
         nmax = min(n_max, teeth[name] // 2)
+        # the harmonics of the family's own components: a coarse mesh mixes nearby modes of
+        # other families a little, which must not decide the nodal diameters
+        comps = (uz,) if axial > 0.5 else (ur, ut)
         e = np.zeros(nmax + 1)
         for n in range(nmax + 1):
             ph = np.exp(-1j * n * th)
-            amp = sum(abs(np.sum(w * comp * ph)) ** 2 for comp in (ur, ut, uz))
+            amp = sum(abs(np.sum(w * comp * ph)) ** 2 for comp in comps)
             e[n] = amp * (1.0 if n == 0 else 4.0)
         nd = int(np.argmax(e))
         if axial > 0.5:
@@ -278,8 +281,6 @@ def classify_modes(nodes, node_gear, weights, shapes, omega2, centres, teeth, n_
             m['order'], m['member'] = counts[key], 'a' if m['nd'] > 0 else ''
         last[key] = i
     for m in out:
-        if m['member'] == 'a':
-            pass
         m['label'] = f"{m['gear']}/{m['family']}/{m['nd']}ND/{m['order']}{m['member']}"
     return out
 
