@@ -377,6 +377,12 @@ def comparison_rows(gearset, basis, summary, rating):
             f = basis.frequencies[i]
             rows.append((f'mode {i + 1} (Hz)', f'{f_paper:.2f}', f'{f:.2f}',
                          f'{100.0 * (f - f_paper) / f_paper:+.1f} %'))
+    from gear_twin.precompute import is_paper_gearset
+    if basis is not None and is_paper_gearset(gearset):
+        # the stored result of gear_twin_calibrate on the paper's modes (README: FE model
+        # updating); read, not recomputed, so the demo stays fast
+        from gear_twin.fe.calibrate import stored_rows
+        rows.extend(stored_rows(default_gearset_path().parent / 'paper_calibration.json'))
     n = gearset.rating.speed * 30.0 / math.pi
     f_mesh = gearset.pinion.teeth * n / 60.0
     rows.append(('mesh frequency (Hz)', f'{f_mesh:.1f} (z1 n / 60)', f'{f_mesh:.1f}', 'exact'))

@@ -22,7 +22,7 @@ LABELS = ['wheel/axial/1ND/1a', 'wheel/torsion/0ND/1', 'wheel/axial/0ND/1',
 
 
 def _measured_from(gearset, labels):
-    """The 'measurement': a fresh mesh of the true blank (not the fit's morphed mesh)."""
+    """Return the 'measurement': a fresh mesh of the true blank (not the fit's mesh)."""
     m = mesh_single_gear(gearset, 'wheel', sizes=TINY, order=2)
     r = sens.solve_morphed(m, gearset, gearset, [], 8, gears=('wheel',), derivatives=False,
                            solver='scipy')

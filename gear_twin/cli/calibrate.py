@@ -34,8 +34,8 @@ def _parser():
                         'a bare name for every gear with measured modes (default '
                         'face_width,bore_radius)')
     p.add_argument('--bounds', default='',
-                   help="'gear.name=lo:hi,...' in m (default: plausible ranges, see "
-                        "fe.calibrate.default_bounds)")
+                   help='gear.name=lo:hi,... in m (default: plausible ranges, see '
+                        'fe.calibrate.default_bounds)')
     p.add_argument('--sigma-pct', type=float, default=100 * cal.DEFAULT_SIGMA,
                    help='measurement uncertainty of each frequency, %% (default 0.5)')
     p.add_argument('--preset', default='coarse', help='mesh preset of the fit (default coarse)')

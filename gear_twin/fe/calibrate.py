@@ -372,7 +372,7 @@ def _uncertainty(jac, values):
 
 def calibrate(gearset, measured, params, bounds=None, preset='coarse', order=2, n_modes=None,
               sigma=DEFAULT_SIGMA, cache_dir=None, remesh_passes=1, solver='scipy',
-              progress=None, ftol=1e-8, max_nfev=40, labels=None):
+              progress=None, ftol=1e-8, max_nfev=40, labels=None, jacobian='analytic'):
     """
     Fit the Parameters params of gearset to the measured frequencies; return CalibrationResult.
 
@@ -380,7 +380,11 @@ def calibrate(gearset, measured, params, bounds=None, preset='coarse', order=2, 
     uncertainty of the measurement (-); remesh_passes: fresh meshes of the fitted geometry to
     refit from (0: stay on the morphed start mesh); progress(kind, seconds) is called after
     every FE solve. labels: the pairing (default ``pair_modes`` at the start geometry).
+    jacobian: 'analytic' (the eigenvalue sensitivities) or 'fd' (least_squares' own forward
+    differences of re-solved frequencies, step 1e-5 relative: the peer of bench/calibrate.py).
     """
+    if jacobian not in ('analytic', 'fd'):
+        raise CalibrationError(f'jacobian = {jacobian!r}: allowed analytic, fd')
     from scipy.optimize import least_squares
 
     t0 = time.perf_counter()
@@ -416,7 +420,7 @@ def calibrate(gearset, measured, params, bounds=None, preset='coarse', order=2, 
                 gs = sens.with_values(gearset, params, xv)
             except ConfigError as exc:
                 raise CalibrationError(f'a trial blank is invalid ({exc}); narrow --bounds')
-            solves = model.evaluate(gs)
+            solves = model.evaluate(gs, derivatives=jacobian == 'analytic')
             f = np.zeros(len(measured))
             jac = np.zeros((len(measured), len(params)))
             for k, lab in enumerate(labels):
@@ -435,8 +439,11 @@ def calibrate(gearset, measured, params, bounds=None, preset='coarse', order=2, 
 
         if start_freq is None:
             start_freq = at(x)[0]
-        sol = least_squares(fun, x, jac=jac, bounds=(np.array([b[0] for b in lims]),
-                                                     np.array([b[1] for b in lims])),
+        analytic = jacobian == 'analytic'
+        sol = least_squares(fun, x, jac=jac if analytic else '2-point',
+                            diff_step=None if analytic else 1e-5,
+                            bounds=(np.array([b[0] for b in lims]),
+                                    np.array([b[1] for b in lims])),
                             x_scale=np.abs(x0), method='trf', ftol=ftol, xtol=1e-8,
                             gtol=1e-10, max_nfev=max_nfev)
         passes.append({'values': sol.x.tolist(), 'cost': float(sol.cost), 'nfev': int(sol.nfev),
@@ -578,8 +585,8 @@ def write_calibrated_yaml(source, out, result, command=''):
                    if conf else '')
                 + f'; start {result.start_values[j]:.6g}')
         lines = _set_yaml_value(lines, path, f'{result.values[j]:.6g}', note, source)
-    head = ['# Calibrated gear set written by gear_twin_calibrate' + (f': {command}'
-                                                                       if command else ''),
+    by = f': {command}' if command else ''
+    head = ['# Calibrated gear set written by gear_twin_calibrate' + by,
             f'# from {source}; fitted: ' + ', '.join(p.label for p in result.params)]
     Path(out).write_text('\n'.join(head + lines) + '\n')
     back = load_gearset(out)
@@ -632,7 +639,7 @@ def _set_yaml_value(lines, path, value, note, source):
 
 
 def result_json(result):
-    """A JSON-able summary of a CalibrationResult."""
+    """Return a JSON-able summary of a CalibrationResult."""
     return {
         'params': [p.label for p in result.params], 'values_m': result.values.tolist(),
         'start_m': result.start_values.tolist(),
@@ -651,3 +658,28 @@ def result_json(result):
         'fe_solves': result.fe_solves, 'cache_hits': result.cache_hits,
         'seconds': result.seconds, 'passes': result.passes, 'confirm': result.confirm,
     }
+
+
+def stored_rows(path):
+    """
+    Rows (quantity, paper, twin, note) of a stored calibration JSON for the demo's table.
+
+    Empty if the file is missing or unreadable (the demo then shows no calibration rows).
+    """
+    try:
+        d = json.loads(Path(path).read_text())
+        fit = ', '.join(f'{lab.split(".", 1)[1]} {1e3 * v:.2f} mm' for lab, v in
+                        zip(d['params'], d['values_m']))
+        rows = [('calibrated blank (gear_twin_calibrate)', 'not given', fit,
+                 f'{d["preset"]} fit to the four modes, max residual'
+                 f' {d["max_residual_pct"]:.2f} %')]
+        conf = d.get('confirm') or {}
+        for k, (f_m, f_fe) in enumerate(zip(d['measured_hz'], d['fe_hz'])):
+            note = f'{100.0 * (f_fe - f_m) / f_m:+.2f} % ({d["labels"][k]})'
+            if conf:
+                note += f'; {conf["preset"]} {conf["frequencies"][k]:.1f} Hz'
+            rows.append((f'mode {k + 1}, calibrated blank (Hz)', f'{f_m:.2f}', f'{f_fe:.1f}',
+                         note))
+        return rows
+    except (OSError, ValueError, KeyError, TypeError, IndexError):
+        return []

@@ -14,8 +14,8 @@ Geometry and placement
     (bore..hub_radius) of width web.hub_width recessed or standing proud of the faces, cut and
     fused by OCC into one volume (a conformal mesh). The pinion centre is at the origin, the
     wheel centre at (a, 0, 0) with a the working centre distance. Pinion tooth k is centred
-    at angle 2 pi k / z1; wheel tooth k at angle pi - pi / z2 + 2 pi k / z2 about the wheel centre, so that pinion tooth 0
-    sits centred on the line of centres inside a wheel space (zero backlash at the working
+    at angle 2 pi k / z1; wheel tooth k at angle pi - pi / z2 + 2 pi k / z2 about the wheel
+    centre, so that pinion tooth 0 sits centred on the line of centres inside a wheel space (zero backlash at the working
     centre distance; a larger given centre distance splits the backlash equally on both
     flanks). The pinion drives counter-clockwise (+z), the wheel turns clockwise; the line of
     action runs from T1 = r_b1 (cos a_w, -sin a_w) towards T2 = (a, 0) + r_b2 (-cos a_w, sin a_w),
