@@ -583,7 +583,8 @@ def write_calibrated_yaml(source, out, result, command=''):
                 f' mesh: {unc}; max residual {result.max_residual_pct:.2f} %'
                 + (f' ({conf["preset"]}: {max(abs(r) for r in conf["residual_pct"]):.2f} %)'
                    if conf else '')
-                + f'; start {result.start_values[j]:.6g}')
+                + (f'; AT ITS {result.at_bound[j].upper()} BOUND' if result.at_bound[j]
+                   else '') + f'; start {result.start_values[j]:.6g}')
         lines = _set_yaml_value(lines, path, f'{result.values[j]:.6g}', note, source)
     by = f': {command}' if command else ''
     head = ['# Calibrated gear set written by gear_twin_calibrate' + by,
