@@ -24,7 +24,7 @@ import time
 from gear_twin.fe import calibrate as cal
 from gear_twin.fe import sensitivity as sens
 from gear_twin.fe.mesh import mesh_single_gear
-from gear_twin.params import load_gearset
+from gear_twin.model.params import load_gearset
 import numpy as np
 
 PAPER = (1631.48, 1650.80, 1755.15, 1849.75)

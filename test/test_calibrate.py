@@ -4,7 +4,7 @@ from gear_twin.cli import calibrate as cli
 from gear_twin.fe import calibrate as cal
 from gear_twin.fe import sensitivity as sens
 from gear_twin.fe.mesh import mesh_single_gear, MeshSize
-from gear_twin.params import Gear, GearSet, load_gearset, Web
+from gear_twin.model.params import Gear, GearSet, load_gearset, Web
 import numpy as np
 import pytest
 import yaml

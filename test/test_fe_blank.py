@@ -4,9 +4,10 @@ import math
 
 from gear_twin.fe import sensitivity as sens
 from gear_twin.fe.mesh import mesh_single_gear, MeshSize
-from gear_twin.geometry import pair_geometry
-from gear_twin.iso6336 import rate_gearset
-from gear_twin.params import ConfigError, Gear, GearSet, gearset_from_dict, load_gearset, Web
+from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.iso6336 import rate_gearset
+from gear_twin.model.params import (ConfigError, Gear, GearSet, gearset_from_dict,
+                                    load_gearset, Web)
 import numpy as np
 import pytest
 from test_fe_mesh import _outline_area, _volumes

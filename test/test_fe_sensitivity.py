@@ -2,7 +2,7 @@
 
 from gear_twin.fe import sensitivity as sens
 from gear_twin.fe.mesh import mesh_single_gear
-from gear_twin.params import Gear, GearSet, Web
+from gear_twin.model.params import Gear, GearSet, Web
 import numpy as np
 import pytest
 

@@ -13,7 +13,7 @@ import sys
 import time
 
 from gear_twin.fe import calibrate as cal
-from gear_twin.params import ConfigError, load_gearset
+from gear_twin.model.params import ConfigError, load_gearset
 
 
 def _parser():

@@ -45,9 +45,9 @@ from pathlib import Path
 import re
 import time
 
-from gear_twin.basis import fe_hash
 from gear_twin.fe import sensitivity as sens
-from gear_twin.params import ConfigError, load_gearset
+from gear_twin.fe.basis import fe_hash
+from gear_twin.model.params import ConfigError, load_gearset
 import numpy as np
 
 IDENTIFIABLE_STD = 0.10     # relative std above which a parameter counts as not determined

@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 import math
 
 from gear_twin.fe import assembly, eigen
-from gear_twin.geometry import pair_geometry
+from gear_twin.model.geometry import pair_geometry
 import numpy as np
 
 #: Free blank parameters of one gear: name -> (path in the Gear dataclass, needs a web).
