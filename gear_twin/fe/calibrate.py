@@ -671,9 +671,11 @@ def stored_rows(path):
         d = json.loads(Path(path).read_text())
         fit = ', '.join(f'{lab.split(".", 1)[1]} {1e3 * v:.2f} mm' for lab, v in
                         zip(d['params'], d['values_m']))
+        bound = [lab for lab, b in zip(d['params'], d.get('at_bound', [])) if b]
         rows = [('calibrated blank (gear_twin_calibrate)', 'not given', fit,
                  f'{d["preset"]} fit to the four modes, max residual'
-                 f' {d["max_residual_pct"]:.2f} %')]
+                 f' {d["max_residual_pct"]:.2f} %'
+                 + (f'; {", ".join(bound)} at its bound' if bound else ''))]
         conf = d.get('confirm') or {}
         for k, (f_m, f_fe) in enumerate(zip(d['measured_hz'], d['fe_hz'])):
             note = f'{100.0 * (f_fe - f_m) / f_m:+.2f} % ({d["labels"][k]})'
