@@ -19,8 +19,8 @@ Geometry and placement
     (zero backlash at the working centre distance; a larger given centre distance splits the
     backlash equally on both flanks). The pinion drives counter-clockwise (+z), the wheel
     turns clockwise; the line of action runs from T1 = r_b1 (cos a_w, -sin a_w) towards
-    T2 = (a, 0) + r_b2 (-cos a_w, sin a_w), the path of contact from A (s = 0, wheel tip) to E (s = g_alpha, pinion tip), as in
-    ``gear_twin.model.geometry``. Drive flanks are the counter-clockwise (+psi) flank of every
+    T2 = (a, 0) + r_b2 (-cos a_w, sin a_w), the path of contact from A (s = 0, wheel tip) to
+    E (s = g_alpha, pinion tip), as in ``gear_twin.model.geometry``. Drive flanks are the counter-clockwise (+psi) flank of every
     tooth of both gears. Pinion tooth 0 and wheel tooth 0 are the *reference teeth*: their drive
     flanks touch each other in this position at ``metadata['reference_contact_s']``.
 
