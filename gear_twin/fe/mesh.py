@@ -6,23 +6,23 @@ assembly, solve and export code consume. gmsh is imported inside the functions o
 of gear_twin runs without it.
 
 Geometry and placement
-    Each gear is the rack-generated outline of ``gear_twin.model.profile`` (exact involute
-    flanks, trochoidal root fillets, tip and root circles) with its bore, extruded along z over
-    z in [-b/2, b/2] (mid-plane z = 0) and meshed as a true 3D solid. When ``gear.web`` is set
-    the blank is a rim + web + hub (``blank_regions``): the web recesses between
-    web.hub_radius and web.rim_radius (the web of thickness t at z = web.offset) and the hub
-    (bore..hub_radius) of width web.hub_width recessed or standing proud of the faces, cut and
-    fused by OCC into one volume (a conformal mesh). The pinion centre is at the origin, the
-    wheel centre at (a, 0, 0) with a the working centre distance. Pinion tooth k is centred
-    at angle 2 pi k / z1; wheel tooth k at angle pi - pi / z2 + 2 pi k / z2 about the wheel
-    centre, so that pinion tooth 0 sits centred on the line of centres inside a wheel space
-    (zero backlash at the working centre distance; a larger given centre distance splits the
-    backlash equally on both flanks). The pinion drives counter-clockwise (+z), the wheel
-    turns clockwise; the line of action runs from T1 = r_b1 (cos a_w, -sin a_w) towards
-    T2 = (a, 0) + r_b2 (-cos a_w, sin a_w), the path of contact from A (s = 0, wheel tip) to
-    E (s = g_alpha, pinion tip), as in ``gear_twin.model.geometry``. Drive flanks are the counter-clockwise (+psi) flank of every
-    tooth of both gears. Pinion tooth 0 and wheel tooth 0 are the *reference teeth*: their drive
-    flanks touch each other in this position at ``metadata['reference_contact_s']``.
+    Each gear is the rack-generated outline of ``gear_twin.model.profile`` (exact involute flanks,
+    trochoidal root fillets, tip and root circles) with its bore, extruded along z over z in [-b/2,
+    b/2] (mid-plane z = 0) and meshed as a true 3D solid. When ``gear.web`` is set the blank is a
+    rim + web + hub (``blank_regions``): the web recesses between web.hub_radius and web.rim_radius
+    (the web of thickness t at z = web.offset) and the hub (bore..hub_radius) of width
+    web.hub_width recessed or standing proud of the faces, cut and fused by OCC into one volume (a
+    conformal mesh). The pinion centre is at the origin, the wheel centre at (a, 0, 0) with a the
+    working centre distance. Pinion tooth k is centred at angle 2 pi k / z1; wheel tooth k at angle
+    pi - pi / z2 + 2 pi k / z2 about the wheel centre, so that pinion tooth 0 sits centred on the
+    line of centres inside a wheel space (zero backlash at the working centre distance; a larger
+    given centre distance splits the backlash equally on both flanks). The pinion drives
+    counter-clockwise (+z), the wheel turns clockwise; the line of action runs from T1 = r_b1 (cos
+    a_w, -sin a_w) towards T2 = (a, 0) + r_b2 (-cos a_w, sin a_w), the path of contact from A (s =
+    0, wheel tip) to E (s = g_alpha, pinion tip), as in ``gear_twin.model.geometry``. Drive flanks
+    are the counter-clockwise (+psi) flank of every tooth of both gears. Pinion tooth 0 and wheel
+    tooth 0 are the *reference teeth*: their drive flanks touch each other in this position at
+    ``metadata['reference_contact_s']``.
 
 Arrays of ``GearMesh``
     ``nodes`` (n, 3) float64 m; ``elements`` (e, 4) or (e, 10) int64 0-based node indices in
