@@ -91,3 +91,10 @@ def test_degenerate_pair_uses_the_projected_derivative():
     naive = np.einsum('ij,ij->j', phi, (dk - w * dm) @ phi)
     assert np.abs(naive[1:3] - an[1:3]).max() > 1e-2
     np.testing.assert_allclose(fd[[0, 3, 4, 5]], an[[0, 3, 4, 5]], rtol=1e-6)
+
+
+def test_a_parameter_at_a_face_junction_is_refused(mesh):
+    """hub_width = face width: growing the hub would add faces the mesh does not have."""
+    gs = sens.with_values(GS, [sens.Parameter('pinion', 'hub_width')], [GS.pinion.face_width])
+    with pytest.raises(ValueError, match='pinion.hub_width = 0.016 m sits where two faces'):
+        sens.node_velocity(mesh, gs, gs, sens.Parameter('pinion', 'hub_width'))

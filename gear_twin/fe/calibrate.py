@@ -420,7 +420,10 @@ def calibrate(gearset, measured, params, bounds=None, preset='coarse', order=2, 
                 gs = sens.with_values(gearset, params, xv)
             except ConfigError as exc:
                 raise CalibrationError(f'a trial blank is invalid ({exc}); narrow --bounds')
-            solves = model.evaluate(gs, derivatives=jacobian == 'analytic')
+            try:
+                solves = model.evaluate(gs, derivatives=jacobian == 'analytic')
+            except ValueError as exc:
+                raise CalibrationError(str(exc)) from None
             f = np.zeros(len(measured))
             jac = np.zeros((len(measured), len(params)))
             for k, lab in enumerate(labels):

@@ -167,6 +167,15 @@ def node_velocity(mesh, gearset0, gearset, param):
     """dX/dp (n, 3) m/m of the morphed nodes at gearset for one Parameter (exact)."""
     v = gear_value(getattr(gearset, param.gear), param.name)
     h = 1e-3 * v
+    counts = []
+    for g in (gearset0, gearset, with_values(gearset, [param], [v + h])):
+        r, z = knots(getattr(g, param.gear))
+        counts.append((np.unique(np.round(r, 12)).size, np.unique(np.round(z, 12)).size))
+    if len(set(counts)) != 1:
+        raise ValueError(f'{param.label} = {v:g} m sits where two faces of the blank meet (e.g.'
+                         ' a hub width equal to the face width, a web as thick as the face'
+                         '): changing it adds faces the mesh does not have; start from a blank'
+                         ' where they differ')
     plus = morph(mesh, gearset0, with_values(gearset, [param], [v + h]))
     minus = morph(mesh, gearset0, with_values(gearset, [param], [v - h]))
     return (plus - minus) / (2.0 * h)     # the map is linear in the knots: exact
