@@ -13,7 +13,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.json')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -35,6 +35,7 @@ setup(
             'gear_twin_demo = gear_twin.cli.demo:main',
             'gear_twin_bag = gear_twin.cli.bagtool:main',
             'gear_twin_fleet = gear_twin.cli.fleet:main',
+            'gear_twin_calibrate = gear_twin.cli.calibrate:main',
         ],
     },
 )
