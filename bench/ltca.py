@@ -100,7 +100,7 @@ def hertz_penetration(force, gearset, geom, s, thickness, penalty):
 
 def ccx_position(exe, work, tag, gs, geom, s, sizes, torque, args, spring, reuse):
     """Mesh, write and solve one position; return (theta, pair list, forces (P,), seconds, n)."""
-    slab = cs.slab_mesh(gs, s, sizes, geom)
+    slab = cs.slab_mesh(gs, s, sizes, geom, interference=args.interference)
     wedges = cs.extrude(slab, args.thickness)
     on_path = [i for i, (_, _, sp) in enumerate(slab.pairs) if 0.0 <= sp <= geom.path_of_contact]
     penalty = args.penalty_factor * gs.material.youngs_modulus / sizes.contact
@@ -114,7 +114,8 @@ def ccx_position(exe, work, tag, gs, geom, s, sizes, torque, args, spring, reuse
         stamp.write_text(repr(sec))
     theta, fxy = cs.read_results(dat, names)
     pairs = [slab.pairs[i] for i in on_path]
-    return theta, pairs, np.hypot(fxy[:, 0], fxy[:, 1]), sec, wedges.nodes.shape[0], penalty
+    lste = theta * geom.pinion.base_radius + args.interference
+    return theta, lste, pairs, np.hypot(fxy[:, 0], fxy[:, 1]), sec, wedges.nodes.shape[0], penalty
 
 
 def twin_position(gs, comp, geom, phase, load):
@@ -141,9 +142,11 @@ def main(argv=None):
     ap.add_argument('--thickness', type=float, default=3.0e-3, help='slab face width (m)')
     ap.add_argument('--contact-size', type=float, default=0.04e-3, help='m, at contact points')
     ap.add_argument('--flank-size', type=float, default=0.3e-3, help='m, on the flanks in mesh')
-    ap.add_argument('--patch', type=float, default=0.6e-3,
+    ap.add_argument('--patch', type=float, default=0.4e-3,
                     help='half length (m) of the contact surfaces around each contact point')
-    ap.add_argument('--penalty-factor', type=float, default=10.0)
+    ap.add_argument('--penalty-factor', type=float, default=5.0)
+    ap.add_argument('--interference', type=float, default=0.3e-6,
+                    help='initial overlap (m) of the flanks along the line of action')
     ap.add_argument('--refine-positions', default='',
                     help='comma-separated position indices to repeat with the sizes halved')
     ap.add_argument('--threads', type=int, default=2)
@@ -178,7 +181,7 @@ def main(argv=None):
     conv = []
     for i, ph in enumerate(phases):
         s = ph * pb
-        theta, pairs, force, sec, n_nodes, penalty = ccx_position(
+        theta, lste, pairs, force, sec, n_nodes, penalty = ccx_position(
             exe, work, f'pos{i}', gs, geom, s, sizes, torque, args, spring, args.reuse)
         seconds += sec
         load = (torque - spring * theta) / rb1
@@ -189,7 +192,7 @@ def main(argv=None):
             print(f'  WARNING position {i}: gear_twin loads pairs off the path ({off:.2f} N)'
                   ' that have no contact surface in CalculiX')
         a.append(d_tw)
-        b.append(theta * rb1)
+        b.append(lste)
         rows = []
         for (p, w, sp), fc in zip(pairs, force):
             ft = f_tw.get(min(f_tw, key=lambda x: abs(x - sp)), 0.0)
@@ -200,12 +203,12 @@ def main(argv=None):
               f' {b[-1] * 1e6:.4f} um twin {d_tw * 1e6:.4f} um; sum F ccx {force.sum():.2f} N'
               f' (load {load:.2f} N); ' + '; '.join(rows), flush=True)
         if i in refine:
-            theta2, _, force2, sec2, n2, _ = ccx_position(
+            _, lste2, _, force2, sec2, n2, _ = ccx_position(
                 exe, work, f'pos{i}_fine', gs, geom, s, sizes.refined(2.0), torque, args,
                 spring, args.reuse)
-            conv.append((i, b[-1], theta2 * rb1, force / force.sum(), force2 / force2.sum()))
-            print(f'  refined x2 ({n2} nodes, {sec2:.0f} s): LSTE {theta2 * rb1 * 1e6:.4f} um'
-                  f' ({(theta2 * rb1 - b[-1]) * 1e9:+.1f} nm), shares'
+            conv.append((i, b[-1], lste2, force / force.sum(), force2 / force2.sum()))
+            print(f'  refined x2 ({n2} nodes, {sec2:.0f} s): LSTE {lste2 * 1e6:.4f} um'
+                  f' ({(lste2 - b[-1]) * 1e9:+.1f} nm), shares'
                   f' {np.round(force2 / force2.sum(), 4).tolist()} vs'
                   f' {np.round(force / force.sum(), 4).tolist()}', flush=True)
     a, b = np.array(a), np.array(b)

@@ -47,6 +47,8 @@ def test_sizes_are_validated():
         cs.SlabSizes(contact=1e-3, flank=0.5e-3)
     with pytest.raises(ValueError, match='slab_mesh: s ='):
         cs.slab_mesh(GS, 1.0, SIZES)
+    with pytest.raises(ValueError, match='interference'):
+        cs.slab_mesh(GS, 1e-3, SIZES, interference=-1e-7)
 
 
 def test_placement_is_conjugate(slab):
@@ -148,7 +150,10 @@ def test_ccx_contact_equilibrium(tmp_path):
     geom = pair_geometry(GS)
     sizes = cs.SlabSizes(contact=0.25e-3, contact_radius=0.25e-3, growth=1.0, flank=0.5e-3,
                          tooth=3e-3, body=6e-3, n_flank=20)
-    sl = cs.slab_mesh(GS, 0.4 * geom.base_pitch, sizes, geom)
+    sl = cs.slab_mesh(GS, 0.4 * geom.base_pitch, sizes, geom, interference=0.2e-6)
+    # the interference turns the pinion on by 0.2 um / r_b1 from the touching position
+    ang = cs.placement(GS, 0.4 * geom.base_pitch, geom)
+    assert abs((sl.angles[0] - ang[0]) * geom.pinion.base_radius - 0.2e-6) < 1e-15
     t = 2e-3
     w = cs.extrude(sl, t)
     torque = 5.0

@@ -98,6 +98,7 @@ class SlabMesh:
     pairs: list
     angles: tuple
     s: float
+    interference: float = 0.0
 
 
 def placement(gearset, s, geom=None):
@@ -291,10 +292,15 @@ def _mesh_gear(gearset, geom, name, angle, pairs, sizes, threads):
     return nodes, tri, flank, bore_nodes
 
 
-def slab_mesh(gearset, s, sizes=SlabSizes(), geom=None, threads=1):
+def slab_mesh(gearset, s, sizes=SlabSizes(), geom=None, threads=1, interference=0.0):
     """
     Mesh the pair's transverse face at the position where pair (0, 0) touches at s (m).
 
+    interference (m, >= 0): the pinion is turned on by interference / r_b1 beyond the touching
+    position, so that the flanks of every pair on the path overlap by that much along the line
+    of action (CalculiX's contact search then finds the pairs in its first iteration; a
+    displacement-free first iteration with no contact element would otherwise "converge" with
+    the pinion spun round). The LSTE of a solve is then r_b1 (rotation) + interference.
     Returns a SlabMesh (second-order triangles). Raises ValueError when s is not within half a
     base pitch of the path of contact.
     """
@@ -303,8 +309,11 @@ def slab_mesh(gearset, s, sizes=SlabSizes(), geom=None, threads=1):
     if not (-0.5 * pb <= s <= ga + 0.5 * pb):
         raise ValueError(f'slab_mesh: s = {s!r} m: allowed [{-0.5 * pb:.6g}, '
                          f'{ga + 0.5 * pb:.6g}] m (the path of contact +- half a base pitch)')
+    if not (math.isfinite(interference) and 0.0 <= interference <= 1e-5):
+        raise ValueError(f'slab_mesh: interference = {interference!r} m: allowed [0, 1e-5] m')
     angles = placement(gearset, s, geom)
     pairs = candidate_pairs(gearset, angles, geom)
+    angles = (angles[0] + interference / geom.pinion.base_radius, angles[1])
     ang0 = tooth_angles(gearset)
     parts, offset = [], 0
     flank_edges, bore = {}, {}
@@ -322,7 +331,8 @@ def slab_mesh(gearset, s, sizes=SlabSizes(), geom=None, threads=1):
     body = np.concatenate([np.full(p[1].shape[0], b, dtype=np.int8)
                            for b, p in enumerate(parts)])
     return SlabMesh(nodes=np.concatenate([p[0] for p in parts]), triangles=tri, body=body,
-                    flank_edges=flank_edges, bore=bore, pairs=pairs, angles=angles, s=float(s))
+                    flank_edges=flank_edges, bore=bore, pairs=pairs, angles=angles, s=float(s),
+                    interference=float(interference))
 
 
 def flank_deviation(slab, gearset, geom=None):
