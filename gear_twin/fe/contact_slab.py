@@ -1,15 +1,15 @@
 """
 A contact-refined slab of the gear pair for a CalculiX loaded-contact check of the LTCA.
 
-The loaded tooth contact of gear_twin (``gear_twin.model.tooth_contact``) takes each tooth's compliance
-from FE unit loads and the contact (Hertz) compliance from a closed form. An independent check
-is a static FE run where the teeth really touch: the flanks meet along a line, the Hertzian
+The loaded tooth contact of gear_twin (``gear_twin.model.tooth_contact``) takes each tooth's
+compliance from FE unit loads and the contact (Hertz) compliance from a closed form. An independent
+check is a static FE run where the teeth really touch: the flanks meet along a line, the Hertzian
 contact band is ~0.2 mm wide at the rated load, and a penalty contact resolves that only with
 elements much smaller than the band on both flanks. A 3D mesh of the 20 mm wide gears with such
-elements is out of reach on a small machine, so the check uses a *slab*: the same gear pair with
-a thin face width t (free faces, the same 3D elasticity problem as gear_twin's own FE basis of
-that slab), meshed in the transverse plane with gmsh and extruded into one layer of 15-node
-wedges (CalculiX C3D15).
+elements is out of reach on a small machine, so the check uses a *slab*: the same gear pair with a
+thin face width t (free faces, the same 3D elasticity problem as gear_twin's own FE basis of that
+slab), meshed in the transverse plane with gmsh and extruded into one layer of 15-node wedges
+(CalculiX C3D15).
 
 ``slab_mesh(gearset, s, sizes)`` meshes the pair in the position where the drive flanks of
 pinion tooth 0 and wheel tooth 0 touch at s along the line of action (exact involute
