@@ -1,4 +1,4 @@
-"""Rerun logging throughput of gear_twin.viz.viewer.RerunLogger for a 1e6-sample TwinBlock."""
+"""Rerun logging throughput of gear_twin.viz.logger.RerunLogger for a 1e6-sample TwinBlock."""
 
 import math
 from pathlib import Path
@@ -10,7 +10,8 @@ from types import SimpleNamespace
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.viz.viewer import RerunLogger, SERIES
+from gear_twin.viz.logger import RerunLogger
+from gear_twin.viz.series import SERIES
 import numpy as np
 import rerun as rr
 

@@ -216,7 +216,7 @@ def peak_blueprint(path, t_peak):
     renderer). The time panel is hidden: its moving cursor would be the only change on screen.
     """
     import rerun.blueprint as rrb
-    from gear_twin.viz.viewer import TIMELINE
+    from gear_twin.viz.series import TIMELINE
     from rerun.chunk import RrdReader
     reader = RrdReader(str(path))
     title = 'Gears'

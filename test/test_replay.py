@@ -12,7 +12,7 @@ import time
 
 from builtin_interfaces.msg import Time
 from gear_twin import bag
-from gear_twin.bag import replay
+from gear_twin.bag import inputs, paced, replay, replay_report
 from gear_twin.cli import replay as replay_cli
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
@@ -163,7 +163,7 @@ def test_validation_matches_input_sync_rule_by_rule(gearset):
     value[rng.integers(0, n, 30)] = np.inf
     t_lim, s_lim = limits_from_gearset(gearset)
     for limits, v in ((t_lim, value * 10), (s_lim, value)):
-        mask, counts = replay.validate(replay.Samples(stamp, v, stamp), limits)
+        mask, counts = inputs.validate(inputs.Samples(stamp, v, stamp), limits)
         sync = InputSync(InputConfig(rate=50000.0, max_future=0.0, max_samples=10 ** 6),
                          t_lim, s_lim)
         stream = sync.torque if limits is t_lim else sync.speed
@@ -177,23 +177,23 @@ def test_choose_topics_by_name_and_type():
     types = {'/a/torque': 'geometry_msgs/msg/WrenchStamped',
              '/a/mesh_force': 'geometry_msgs/msg/WrenchStamped',
              '/a/speed': 'geometry_msgs/msg/TwistStamped', '/a/window': 'std_msgs/msg/Float64'}
-    c = replay.choose_topics(types)
+    c = inputs.choose_topics(types)
     assert (c.torque, c.speed, c.joint_states) == ('/a/torque', '/a/speed', None)
     assert c.skipped == {'/a/mesh_force': 'geometry_msgs/msg/WrenchStamped',
                          '/a/window': 'std_msgs/msg/Float64'}
-    c = replay.choose_topics({'/x': types['/a/torque'], '/a/mesh_force': types['/a/torque'],
+    c = inputs.choose_topics({'/x': types['/a/torque'], '/a/mesh_force': types['/a/torque'],
                               '/y': types['/a/speed']})
     assert (c.torque, c.speed) == ('/x', '/y')
-    c = replay.choose_topics(types, torque_topic='/a/window')
+    c = inputs.choose_topics(types, torque_topic='/a/window')
     assert c.torque == '/a/window'
-    c = replay.choose_topics({'/joint_states': 'sensor_msgs/msg/JointState', '/o': 'x/msg/Y'})
+    c = inputs.choose_topics({'/joint_states': 'sensor_msgs/msg/JointState', '/o': 'x/msg/Y'})
     assert c.joint_states == '/joint_states' and c.skipped == {'/o': 'x/msg/Y'}
-    with pytest.raises(replay.ReplayError, match='no torque/speed inputs'):
-        replay.choose_topics({'/o': 'std_msgs/msg/String'})
-    with pytest.raises(replay.ReplayError, match='not in the bag'):
-        replay.choose_topics(types, speed_topic='/nope')
-    with pytest.raises(replay.ReplayError, match='expected one of'):
-        replay.choose_topics(types, speed_topic='/a/torque')
+    with pytest.raises(inputs.ReplayError, match='no torque/speed inputs'):
+        inputs.choose_topics({'/o': 'std_msgs/msg/String'})
+    with pytest.raises(inputs.ReplayError, match='not in the bag'):
+        inputs.choose_topics(types, speed_topic='/nope')
+    with pytest.raises(inputs.ReplayError, match='expected one of'):
+        inputs.choose_topics(types, speed_topic='/a/torque')
 
 
 def test_cli_on_a_truncated_recording(tmp_path, capsys, gearset):
@@ -211,7 +211,7 @@ def test_cli_on_a_truncated_recording(tmp_path, capsys, gearset):
     code = replay_cli.main(['gear_twin_replay', str(tmp_path / 'rec'), '--out',
                             str(tmp_path / 'out'), '--no-progress', '--output-rate', '500'])
     text = capsys.readouterr().out
-    assert code == replay.PARTIAL_EXIT
+    assert code == replay_report.PARTIAL_EXIT
     assert 'recovered' in text and 'incomplete file' in text
     assert 'WARNING        partial input' in text
     s = replay.replay_bag(tmp_path / 'rec', gearset)
@@ -243,8 +243,8 @@ def test_paced_publishing_keeps_timing_and_restamps(tmp_path):
         pub_node = rclpy.create_node('paced_pub', context=ctx)
         time.sleep(0.3)                              # discovery
         start = time.time_ns()
-        s = replay.paced_replay(tmp_path / 'in', pub_node, ['/rig/torque', '/rig/speed'],
-                                rate_factor=2.0, loops=2)
+        s = paced.paced_replay(tmp_path / 'in', pub_node, ['/rig/torque', '/rig/speed'],
+                               rate_factor=2.0, loops=2)
         n_torque = sum(1 for x in samples if x[0] == '/rig/torque')
         end = time.monotonic() + 5.0
         while len(got) < 2 * n_torque and time.monotonic() < end:

@@ -11,7 +11,7 @@ resonance table against the twin's own warnings and the closed form of the mesh 
 import math
 
 from gear_twin import bag
-from gear_twin.bag import replay
+from gear_twin.bag import replay, replay_report
 from gear_twin.cli import replay as replay_cli
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resonance import mesh_mode_frequency
@@ -84,7 +84,7 @@ def test_truncated_bag_is_a_visible_partial_input(tmp_path, gearset, capsys):
     pct = 100.0 * s.input_messages / listed
     code = replay_cli.main(['gear_twin_replay', str(directory), '--no-progress'])
     out = capsys.readouterr().out
-    assert code == replay.PARTIAL_EXIT == 3
+    assert code == replay_report.PARTIAL_EXIT == 3
     line = next(x for x in out.splitlines() if x.startswith('WARNING'))
     assert f'{pct:.1f} % of the input messages the metadata.yaml lists were read' in line
     assert f'({s.input_messages} of {listed})' in line

@@ -1,5 +1,5 @@
 """
-Rerun recordings written by gear_twin.viz.viewer, read back with rerun's own RrdReader.
+Rerun recordings written by gear_twin.viz.logger, read back with rerun's own RrdReader.
 
 The inputs are small synthetic blocks and a synthetic modal basis with the contract's fields:
 two cyclically symmetric rings (one per gear) whose vertices map onto each other under a
@@ -17,8 +17,11 @@ from types import SimpleNamespace
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.viz.viewer import (BLOCK_SERIES, colormap, grpc_url, mode_entity, RerunLogger,
-                                  SERIES, SERIES_BY_ENTITY)
+from gear_twin.viz.blueprint import mode_entity
+from gear_twin.viz.logger import RerunLogger
+from gear_twin.viz.rrd import grpc_url
+from gear_twin.viz.series import BLOCK_SERIES, SERIES, SERIES_BY_ENTITY
+from gear_twin.viz.surfaces import colormap
 import numpy as np
 import pytest
 import rerun as rr
@@ -886,7 +889,7 @@ def test_recording_is_compacted(tmp_path, gearset):
         np.testing.assert_array_equal(scalar_series(rec_tight, series.entity)[1],
                                       scalar_series(rec_loose, series.entity)[1])
     assert blueprint_views(paths[True]).keys() == blueprint_views(paths[False]).keys()
-    from gear_twin.viz.viewer import compact_rrd
+    from gear_twin.viz.rrd import compact_rrd
     bad = tmp_path / 'not_a_recording.rrd'
     bad.write_bytes(b'not an rrd file')
     reason = compact_rrd(bad)

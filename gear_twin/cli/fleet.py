@@ -11,7 +11,7 @@ import os
 import sys
 
 from gear_twin.bag.fleet import example_fleet, FleetError, run_fleet
-from gear_twin.bag.replay import ReplayError
+from gear_twin.bag.inputs import ReplayError
 from gear_twin.cli.replay import add_replay_options, replay_options
 from gear_twin.twin.factory import load_model
 

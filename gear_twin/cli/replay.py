@@ -4,8 +4,10 @@ import argparse
 import sys
 
 from gear_twin import bag
-from gear_twin.bag.replay import (choose_topics, DEFAULT_OUTPUT_RATE, paced_replay, PARTIAL_EXIT,
-                                  replay_bag, ReplayError)
+from gear_twin.bag.inputs import choose_topics, ReplayError
+from gear_twin.bag.paced import paced_replay
+from gear_twin.bag.replay import DEFAULT_OUTPUT_RATE, replay_bag
+from gear_twin.bag.replay_report import PARTIAL_EXIT
 from gear_twin.twin.factory import load_model
 
 

@@ -47,7 +47,7 @@ def main(argv=None):
         return 2
     out = args.out if args.out is not None else args.basis.with_suffix('.rrd')
     # The logger's own warning would repeat the message printed below.
-    logging.getLogger('gear_twin.viz.viewer').addHandler(logging.NullHandler())
+    logging.getLogger('gear_twin.viz.logger').addHandler(logging.NullHandler())
     logger = write_basis_recording(basis, out, gearset=gearset, address=args.connect,
                                    mode_frames=args.frames, mode_amplitude=args.amplitude)
     freq = np.asarray(basis.frequencies)

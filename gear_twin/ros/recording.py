@@ -68,7 +68,7 @@ class RecordingMixin:
 
     def _start_viewer(self, path, address='', mesh_hz=25.0, series_hz=0.0):
         try:
-            from gear_twin.viz.viewer import RerunLogger
+            from gear_twin.viz.logger import RerunLogger
             self._viewer = RerunLogger(basis=self._basis, path=path or None,
                                        address=address or None, max_mesh_hz=mesh_hz,
                                        gearset=self._gearset, max_series_hz=series_hz or None)

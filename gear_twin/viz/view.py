@@ -13,7 +13,7 @@ document. With --config the gears are placed in mesh and the line of action is d
 def write_basis_recording(basis, out=None, gearset=None, address=None, mode_frames=24,
                           mode_amplitude=0.08):
     """Write the basis-only recording to out (.rrd) and/or address; return the closed logger."""
-    from gear_twin.viz.viewer import RerunLogger
+    from gear_twin.viz.logger import RerunLogger
     logger = RerunLogger(basis=basis, path=out, address=address, gearset=gearset,
                          max_mesh_hz=0, layout='basis', mode_frames=mode_frames,
                          mode_amplitude=mode_amplitude)
