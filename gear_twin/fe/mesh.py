@@ -723,6 +723,30 @@ def tooth_contact_positions(gearset, geom=None):
 BORE_SEGMENTS = 24
 
 
+def mesh_arguments(gearset, order, preset, sizes, s_grid, n_contact):
+    """
+    Check the arguments every gear mesher takes; return (sizes, pair geometry, s_grid).
+
+    order 1 or 2; sizes, or else the preset's (PRESETS); s_grid the contact positions along the
+    path (m, in [0, g_alpha]), or else n_contact of them evenly spaced.
+    """
+    if order not in (1, 2):
+        raise ValueError(f'order = {order!r}: allowed 1 (4-node) or 2 (10-node tetrahedra)')
+    if sizes is None:
+        if preset not in PRESETS:
+            raise ValueError(f'preset = {preset!r}: allowed {", ".join(PRESETS)}')
+        sizes = PRESETS[preset]
+    geom = pair_geometry(gearset)
+    if s_grid is None:
+        s_grid = np.linspace(0.0, geom.path_of_contact, int(n_contact))
+    s_grid = np.asarray(s_grid, dtype=float)
+    if s_grid.ndim != 1 or np.any(s_grid < -1e-12) or \
+            np.any(s_grid > geom.path_of_contact * (1 + 1e-12)):
+        raise ValueError(f's_grid: must be a 1D array in [0, g_alpha = {geom.path_of_contact:g}]'
+                         ' m')
+    return sizes, geom, s_grid
+
+
 def mesh_gear_pair(gearset, preset='coarse', order=2, s_grid=None, n_contact=21,
                    sizes=None, gears=GEARS, threads=2, bore_sizes=None):
     """
@@ -742,23 +766,10 @@ def mesh_gear_pair(gearset, preset='coarse', order=2, s_grid=None, n_contact=21,
     limited to 2 pi r_bore / BORE_SEGMENTS (halved again if needed; ``bore_sizes``: {gear: m},
     also to force it). ``metadata['bore_size']`` records it.
     """
-    if order not in (1, 2):
-        raise ValueError(f'order = {order!r}: allowed 1 (4-node) or 2 (10-node tetrahedra)')
-    if sizes is None:
-        if preset not in PRESETS:
-            raise ValueError(f'preset = {preset!r}: allowed {", ".join(PRESETS)}')
-        sizes = PRESETS[preset]
     gears = tuple(gears)
+    sizes, geom, s_grid = mesh_arguments(gearset, order, preset, sizes, s_grid, n_contact)
     if not gears or any(g not in GEARS for g in gears):
         raise ValueError(f'gears = {gears!r}: allowed a subset of {GEARS}')
-    geom = pair_geometry(gearset)
-    if s_grid is None:
-        s_grid = np.linspace(0.0, geom.path_of_contact, int(n_contact))
-    s_grid = np.asarray(s_grid, dtype=float)
-    if s_grid.ndim != 1 or np.any(s_grid < -1e-12) or \
-            np.any(s_grid > geom.path_of_contact * (1 + 1e-12)):
-        raise ValueError(f's_grid: must be a 1D array in [0, g_alpha = {geom.path_of_contact:g}]'
-                         ' m')
     t_start = time.perf_counter()
     a = geom.centre_distance
     placement = {'pinion': (gearset.pinion, (0.0, 0.0), 0.0, geom.pinion, 0),

@@ -34,7 +34,6 @@ import time
 
 from gear_twin.fe import mesh as fm
 from gear_twin.model import profile as prof
-from gear_twin.model.geometry import pair_geometry
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -205,20 +204,7 @@ def mesh_gear_sector(gearset, which, preset='coarse', order=2, s_grid=None, n_co
     """
     if which not in fm.GEARS:
         raise ValueError(f'which = {which!r}: allowed {", ".join(fm.GEARS)}')
-    if order not in (1, 2):
-        raise ValueError(f'order = {order!r}: allowed 1 (4-node) or 2 (10-node tetrahedra)')
-    if sizes is None:
-        if preset not in fm.PRESETS:
-            raise ValueError(f'preset = {preset!r}: allowed {", ".join(fm.PRESETS)}')
-        sizes = fm.PRESETS[preset]
-    geom = pair_geometry(gearset)
-    if s_grid is None:
-        s_grid = np.linspace(0.0, geom.path_of_contact, int(n_contact))
-    s_grid = np.asarray(s_grid, dtype=float)
-    if s_grid.ndim != 1 or np.any(s_grid < -1e-12) or \
-            np.any(s_grid > geom.path_of_contact * (1 + 1e-12)):
-        raise ValueError(f's_grid: must be a 1D array in [0, g_alpha = {geom.path_of_contact:g}]'
-                         ' m')
+    sizes, geom, s_grid = fm.mesh_arguments(gearset, order, preset, sizes, s_grid, n_contact)
     t_start = time.perf_counter()
     bid = fm.GEARS.index(which)
     gear = gearset.pinion if bid == 0 else gearset.wheel
