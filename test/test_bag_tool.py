@@ -49,6 +49,7 @@ split = float(sys.argv[2]) or None
 rec = bag.BagRecorder(sys.argv[1], split_seconds=split, flush_period={flush})
 rec.add_topic('/torque', 'geometry_msgs/msg/WrenchStamped')
 m = WrenchStamped()
+serialize_message(m)            # load the type support before the clock starts
 start = time.monotonic()
 print(time.time_ns(), flush=True)
 i = 0
@@ -100,17 +101,31 @@ def _kill_recording(directory, split, seconds=2.72):
     return kill_ns
 
 
+def _split_starts(stamps, split):
+    """First stamps (ns) of the split files BagRecorder makes of ``stamps`` (no split: one)."""
+    starts = stamps[:1]
+    for t in stamps:
+        if split and t - starts[-1] >= int(split * 1e9):
+            starts.append(t)
+    return starts
+
+
 @pytest.mark.parametrize('split', [0.0, 0.6])
 def test_sigkill_bag_is_plainly_incomplete_then_reindexed_for_every_reader(tmp_path, split):
     directory = tmp_path / 'rig'
     kill_ns = _kill_recording(directory, split)    # 2.72 s: late in a flush period
     files = sorted(directory.glob('*.mcap'))
-    assert len(files) >= (4 if split else 1), files
+    own = _own_values(directory)
+    # the split rule applied to the recovered stamps (a file starts at the first message >=
+    # split after the previous start); a file opened for a message lost in the last flush
+    # period may exist too. Under load the child starts late: count from the stamps, not 2.72 s.
+    starts = _split_starts([t for t, _ in own], split)
+    assert len(files) in (len(starts), len(starts) + 1), (files, len(starts))
+    assert len(starts) >= (2 if split else 1), 'the recording did not span one split'
     # as rosbag2: no metadata.yaml before close, never a stale one listing some of the files
     assert not (directory / 'metadata.yaml').exists()
     with pytest.raises(Exception):
         _rosbags_values(directory)
-    own = _own_values(directory)
     values = [v for _, v in own]
     # a gap-free prefix of what was written, and the flush bound: all but the last 0.5 s
     assert values == [float(i) for i in range(len(values))]
