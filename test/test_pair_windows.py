@@ -7,9 +7,7 @@ the same window table, flags, warnings, per-tooth damage and state, bit for bit 
 relative check would hide nothing an exact one does not).
 """
 
-import importlib.util
 import math
-from pathlib import Path
 
 from gear_twin.model.dynamics import DynamicsState, with_pairs
 from gear_twin.model.pair_stress import pair_stress_tables
@@ -17,14 +15,11 @@ from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
 from gear_twin.twin.pair_windows import PairFastPath
-from gear_twin.twin.twin import Twin
 from gear_twin.twin.windows import QUANTITIES, window_values
 import numpy as np
 import pytest
-
-BENCH_NODE = Path(__file__).resolve().parents[1] / 'bench' / 'node.py'
-STATE = ('time', 'mesh_phase', 'deflection', 'deflection_rate', 'contact', 'last_torque',
-         'last_speed', 'mesh_cycle')
+from twin_compare import (assert_same_snapshot, assert_same_state, snapshot, step,
+                          synthetic_basis, twin_pair)
 
 
 @pytest.fixture(scope='module')
@@ -37,68 +32,25 @@ def gearset():
 @pytest.fixture(scope='module')
 def basis20(gearset):
     """Return the synthetic 20-mode basis of bench/node.py (timing shapes, magnitudes)."""
-    spec = importlib.util.spec_from_file_location('gear_twin_bench_node', BENCH_NODE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.synthetic_basis(gearset.with_model(stiffness_model='square_wave'), 20)
+    return synthetic_basis(gearset.with_model(stiffness_model='square_wave'), 20)
 
 
-def _pair(gs, basis=None, torque=None):
-    twins = (Twin(gs, basis), Twin(gs, basis))
-    for t in twins:
-        t.reset(torque=gs.rating.torque if torque is None else torque)
-    return twins
-
-
-def _snapshot(twin):
-    s = twin.state
-    return ({k: getattr(s, k) for k in STATE}, s.modal_eta.copy(), s.pair_states,
-            [f.damage_per_tooth().copy() for f in twin.fatigue],
-            [(f.damage, f.rate, f.life_remaining(), f.cycles.copy()) for f in twin.fatigue],
-            twin._cycle, twin._last, twin.active_warnings, twin.resonance.active)
-
-
-def _assert_same_state(a, b):
-    sa, sb = _snapshot(a), _snapshot(b)
-    np.testing.assert_equal(sa[0], sb[0])
-    np.testing.assert_array_equal(sa[1], sb[1])
-    np.testing.assert_array_equal(sa[2], sb[2])
-    for x, y in zip(sa[3], sb[3]):
-        np.testing.assert_array_equal(x, y)
-    for x, y in zip(sa[4], sb[4]):
-        assert x[:3] == y[:3]
-        np.testing.assert_array_equal(x[3], y[3])
-    np.testing.assert_equal(sa[5:7], sb[5:7])
-    assert sa[7:] == sb[7:]
-
-
-def _step(ref, fast, torque, speed, window):
-    torque = np.asarray(torque, dtype=float)
-    speed = np.asarray(speed, dtype=float)
-    k = torque.size // window
-    block = ref.advance(torque, speed)
-    expect = window_values(block, k)
-    got = fast.advance_windows(torque, speed, window)
-    assert isinstance(fast._fast, PairFastPath)        # the compiled pair pipeline ran
-    np.testing.assert_array_equal(got.values, expect)
-    np.testing.assert_allclose(got.values, expect, rtol=1e-12, atol=0.0)
-    np.testing.assert_array_equal(got.low_load, block.low_load.reshape(k, window).any(axis=1))
-    np.testing.assert_array_equal(got.contact_loss,
-                                  (block.contact != 1).reshape(k, window).any(axis=1))
-    assert got.warnings == block.warnings
-    _assert_same_state(ref, fast)
-    return block, got
+def pair_step(ref, fast, torque, speed, window):
+    """Return twin_compare.step(...), asserting the compiled pair pipeline ran."""
+    out = step(ref, fast, torque, speed, window)
+    assert isinstance(fast._fast, PairFastPath)
+    return out
 
 
 @pytest.mark.parametrize('with_basis', [False, True])
 def test_rated_load_blocks_of_1_3_20_windows(gearset, basis20, with_basis):
-    ref, fast = _pair(gearset, basis20 if with_basis else None)
+    ref, fast = twin_pair(gearset, basis20 if with_basis else None)
     assert fast.stress_source == ('fe' if with_basis else 'iso')
     rt, rs = gearset.rating.torque, gearset.rating.speed
     for k in (1, 3, 1, 20, 1, 3):
         n = 50 * k
         t = rt * (1.0 + 0.2 * np.sin(np.arange(n) * 0.01))
-        block, got = _step(ref, fast, t, np.full(n, rs), 50)
+        block, got = pair_step(ref, fast, t, np.full(n, rs), 50)
     # The table is the window statistics of the per-pair results (independent of the path).
     f = block.force_dynamic.reshape(3, 50)
     np.testing.assert_allclose(got.values[:, 0, 3], f.mean(axis=1), rtol=1e-14)
@@ -109,22 +61,22 @@ def test_rated_load_blocks_of_1_3_20_windows(gearset, basis20, with_basis):
 
 def test_resonance_run_up_with_contact_loss_and_back_flank(gearset, basis20):
     gs = gearset.with_model(backlash=20e-6)
-    ref, fast = _pair(gs, basis20)
+    ref, fast = twin_pair(gs, basis20)
     rt = gs.rating.torque
     rpm = np.linspace(2000.0, 7000.0, 40)
     for i, r in enumerate(rpm):
         n = 50 * (1 + i % 3)
         t = rt * (1.0 + 0.5 * np.sin(np.arange(n) * 0.3 + i))
-        block, got = _step(ref, fast, t, np.full(n, r * math.pi / 30.0), 50)
+        block, got = pair_step(ref, fast, t, np.full(n, r * math.pi / 30.0), 50)
     # A negative torque swing through zero: low load and the back flank.
     t = 89.5 * np.cos(np.linspace(0.0, 3.0 * math.pi, 400))
     t[::97] = 0.0
-    block, got = _step(ref, fast, t, np.full(400, 300.0), 40)
+    block, got = pair_step(ref, fast, t, np.full(400, 300.0), 40)
     assert np.any(block.contact == -1) and got.contact_loss.any() and got.low_load.any()
 
 
 def test_noisy_speed_interleaved_with_advance(gearset, basis20):
-    alone, mixed = _pair(gearset, basis20)
+    alone, mixed = twin_pair(gearset, basis20)
     rng = np.random.default_rng(3)
     rt, rs = gearset.rating.torque, gearset.rating.speed
     for i in range(16):
@@ -135,12 +87,12 @@ def test_noisy_speed_interleaved_with_advance(gearset, basis20):
         got = (window_values(mixed.advance(t, s), k) if i % 3 == 1
                else mixed.advance_windows(t, s, 50).values)
         np.testing.assert_array_equal(got, expect)
-    _assert_same_state(alone, mixed)
+    assert_same_state(alone, mixed)
 
 
 def test_odd_slot_count_feeds_a_padded_slot(gearset):
     # Three slots: the counters are fed two slots per row, the third padded with NaN (skipped).
-    ref, fast = _pair(gearset)
+    ref, fast = twin_pair(gearset)
     for tw in (ref, fast):
         tab = tw.model.pairs
         keep = slice(1, 4)
@@ -157,18 +109,18 @@ def test_odd_slot_count_feeds_a_padded_slot(gearset):
     assert fast.model.pairs.n_slots == 3
     rt, rs = gearset.rating.torque, gearset.rating.speed
     for k in (1, 4, 2):
-        _step(ref, fast, np.full(50 * k, rt), np.full(50 * k, rs), 50)
+        pair_step(ref, fast, np.full(50 * k, rt), np.full(50 * k, rs), 50)
     assert fast._fast.fields['teeth1'].shape[1] == 2
 
 
 def test_non_finite_results_are_guarded_like_advance(gearset):
-    ref, fast = _pair(gearset)
+    ref, fast = twin_pair(gearset)
     rs = gearset.rating.speed
     t = np.full(150, gearset.rating.torque)
     t[60:100] = 1e305
     t[100:] = 1e307
     with np.errstate(over='ignore', invalid='ignore'):
-        block, got = _step(ref, fast, t, np.full(150, rs), 50)
+        block, got = pair_step(ref, fast, t, np.full(150, rs), 50)
     # The guarded series are finite (the input torque's own mean overflows at 1e307 N m in
     # both paths: input validation upstream rejects such torques).
     assert np.all(np.isfinite(got.values[:2]))
@@ -178,14 +130,14 @@ def test_non_finite_results_are_guarded_like_advance(gearset):
 
 
 def test_bad_input_raises_and_leaves_the_state(gearset):
-    ref, fast = _pair(gearset)
+    ref, fast = twin_pair(gearset)
     rt, rs = gearset.rating.torque, gearset.rating.speed
-    _step(ref, fast, np.full(50, rt), np.full(50, rs), 50)
-    before = _snapshot(fast)
+    pair_step(ref, fast, np.full(50, rt), np.full(50, rs), 50)
+    before = snapshot(fast)
     with pytest.raises(ValueError, match='finite'):
         fast.advance_windows(np.r_[np.full(49, rt), np.nan], np.full(50, rs), 50)
     with pytest.raises(ValueError, match='speed = -0.001'):
         fast.advance_windows(np.full(50, rt), np.r_[np.full(49, rs), -1e-3], 50)
-    after = _snapshot(fast)
-    assert before[0] == after[0] and before[5:] == after[5:]
-    _step(ref, fast, np.full(100, rt), np.full(100, rs), 50)
+    after = snapshot(fast)
+    assert_same_snapshot(before, after)
+    pair_step(ref, fast, np.full(100, rt), np.full(100, rs), 50)

@@ -1,19 +1,14 @@
 """Twin.advance_windows against its reference, window_values(Twin.advance(...)), bit for bit."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
-from gear_twin.twin.twin import Twin, WindowResult
-from gear_twin.twin.windows import LIFE_CLAMP, QUANTITIES, STATS, window_values
+from gear_twin.twin.windows import LIFE_CLAMP, window_values
 import numpy as np
 import pytest
-
-BENCH_NODE = Path(__file__).resolve().parents[1] / 'bench' / 'node.py'
-STATE = ('time', 'mesh_phase', 'deflection', 'deflection_rate', 'contact', 'last_torque',
-         'last_speed')
+from twin_compare import (assert_same_snapshot, assert_same_state, snapshot, step,
+                          synthetic_basis, twin_pair)
 
 
 @pytest.fixture(scope='module')
@@ -24,76 +19,19 @@ def gearset():
     return load_gearset(default_gearset_path()).with_model(stiffness_model='square_wave')
 
 
-def synthetic_basis(gearset, n_modes=20):
-    """Return the synthetic basis of bench/node.py (timing shapes, magnitudes) for a gear set."""
-    spec = importlib.util.spec_from_file_location('gear_twin_bench_node', BENCH_NODE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.synthetic_basis(gearset, n_modes)
-
-
 @pytest.fixture(scope='module')
 def basis20(gearset):
     return synthetic_basis(gearset)
 
 
-def _pair(gs, basis=None, torque=None):
-    """Return a reference twin and a fast twin in the same state."""
-    twins = (Twin(gs, basis), Twin(gs, basis))
-    for t in twins:
-        t.reset(torque=gs.rating.torque if torque is None else torque)
-    return twins
-
-
-def _snapshot(twin):
-    """Return everything advance_windows must leave as advance does (copies)."""
-    s = twin.state
-    return ({k: getattr(s, k) for k in STATE}, s.modal_eta.copy(),
-            [f.damage_per_tooth().copy() for f in twin.fatigue],
-            [(f.damage, f.rate, f.life_remaining(), f.cycles.copy()) for f in twin.fatigue],
-            twin._cycle, twin._last, twin.active_warnings, twin.resonance.active)
-
-
-def _assert_same_state(a, b):
-    sa, sb = _snapshot(a), _snapshot(b)
-    np.testing.assert_equal(sa[0], sb[0])          # NaN-aware (the overflow test)
-    np.testing.assert_array_equal(sa[1], sb[1])
-    for x, y in zip(sa[2], sb[2]):
-        np.testing.assert_array_equal(x, y)
-    for x, y in zip(sa[3], sb[3]):
-        assert x[:3] == y[:3]
-        np.testing.assert_array_equal(x[3], y[3])
-    np.testing.assert_equal(sa[4:6], sb[4:6])
-    assert sa[6:] == sb[6:]
-
-
-def _step(ref, fast, torque, speed, window):
-    """Advance both ways; assert the window table, flags, warnings and state are equal."""
-    torque = np.asarray(torque, dtype=float)
-    speed = np.asarray(speed, dtype=float)
-    k = torque.size // window
-    block = ref.advance(torque, speed)
-    expect = window_values(block, k)
-    got = fast.advance_windows(torque, speed, window)
-    assert isinstance(got, WindowResult) and len(got) == k
-    assert got.values.shape == (k, len(QUANTITIES), len(STATS))
-    np.testing.assert_array_equal(got.values, expect)
-    np.testing.assert_array_equal(got.low_load, block.low_load.reshape(k, window).any(axis=1))
-    np.testing.assert_array_equal(got.contact_loss,
-                                  (block.contact != 1).reshape(k, window).any(axis=1))
-    assert got.warnings == block.warnings
-    _assert_same_state(ref, fast)
-    return block, got
-
-
 def test_twenty_modes_rated_load_k_1_3_20(gearset, basis20):
-    ref, fast = _pair(gearset, basis20)
+    ref, fast = twin_pair(gearset, basis20)
     assert fast.model.n_modes == 20 and fast.stress_source == 'fe'
     rt, rs = gearset.rating.torque, gearset.rating.speed
     for k in (1, 3, 1, 20, 1, 3):
         n = 50 * k
         t = rt * (1.0 + 0.2 * np.sin(np.arange(n) * 0.01))
-        block, got = _step(ref, fast, t, np.full(n, rs), 50)
+        block, got = step(ref, fast, t, np.full(n, rs), 50)
     # Independent checks of the table itself on the last block (k = 3).
     f = block.force_dynamic.reshape(3, 50)
     np.testing.assert_allclose(got.values[:, 0, 0], f[:, -1], rtol=0, atol=0)
@@ -104,28 +42,28 @@ def test_twenty_modes_rated_load_k_1_3_20(gearset, basis20):
 
 
 def test_iso_fallback_without_basis_and_other_windows(gearset):
-    ref, fast = _pair(gearset)
+    ref, fast = twin_pair(gearset)
     assert fast.model.n_modes == 0 and fast.stress_source == 'iso'
     rt, rs = gearset.rating.torque, gearset.rating.speed
     for n, window in ((50, 50), (1000, 50), (60, 20), (7, 7), (50, 50)):
-        _step(ref, fast, np.full(n, rt), np.full(n, rs), window)
+        step(ref, fast, np.full(n, rt), np.full(n, rs), window)
     # Low load (|F_s| < 1 % of rated): dynamic factor 1 and flagged, in some windows only.
     t = np.concatenate([np.full(50, rt), np.full(50, 0.001 * rt), np.full(50, rt)])
-    _, got = _step(ref, fast, t, np.full(150, rs), 50)
+    _, got = step(ref, fast, t, np.full(150, rs), 50)
     np.testing.assert_array_equal(got.low_load, [False, True, False])
     assert got.values[1, 2, 0] == 1.0
 
 
 def test_speed_ramp_across_resonances_gives_the_same_warnings(gearset, basis20):
-    ref, fast = _pair(gearset, basis20)
+    ref, fast = twin_pair(gearset, basis20)
     seen = []
     speeds = np.linspace(0.3, 2.0, 60) * gearset.rating.speed
     for i, w in enumerate(speeds):
         s = np.linspace(w, w * 1.001, 100)
-        _, got = _step(ref, fast, np.full(100, gearset.rating.torque), s, 50)
+        _, got = step(ref, fast, np.full(100, gearset.rating.torque), s, 50)
         seen += list(got.warnings)
         if i % 7 == 3:                       # constant speed: the cached resonance texts
-            _step(ref, fast, np.full(50, gearset.rating.torque), np.full(50, w), 50)
+            step(ref, fast, np.full(50, gearset.rating.torque), np.full(50, w), 50)
     assert any(text.startswith('resonance:') for text in seen)
     assert len(set(seen)) >= 3
 
@@ -133,7 +71,7 @@ def test_speed_ramp_across_resonances_gives_the_same_warnings(gearset, basis20):
 def test_noisy_speed_at_a_resonance_keeps_warnings_and_texts(gearset, basis20):
     # Rated speed excites body modes (3 x and 4 x mesh frequency within 10 %); a measured
     # speed changes every block, so the texts (rpm, Hz, %) change while the keys do not.
-    ref, fast = _pair(gearset, basis20)
+    ref, fast = twin_pair(gearset, basis20)
     rng = np.random.default_rng(11)
     rt, rs = gearset.rating.torque, gearset.rating.speed
     for i in range(24):
@@ -149,25 +87,25 @@ def test_noisy_speed_at_a_resonance_keeps_warnings_and_texts(gearset, basis20):
         if i % 4 == 0:
             assert fast.active_warnings == ref.active_warnings
     assert len(ref.active_warnings) >= 1
-    _assert_same_state(ref, fast)
+    assert_same_state(ref, fast)
 
 
 def test_backlash_contact_loss_flags_and_warning(gearset):
     # Near the mesh resonance the teeth separate (as in test_dynamics).
     gs = gearset.with_model(backlash=50e-6)
-    ref, fast = _pair(gs, torque=89.5)
+    ref, fast = twin_pair(gs, torque=89.5)
     speed = np.full(800, 6100.3 * math.pi / 30)
-    block, got = _step(ref, fast, np.full(800, 89.5), speed, 50)
+    block, got = step(ref, fast, np.full(800, 89.5), speed, 50)
     assert 0.1 < np.mean(block.contact == 0) < 0.9
     assert got.contact_loss.any() and any(w.startswith('contact loss') for w in got.warnings)
     # Torque reversal: drive flank -> back flank.
     t = 89.5 * np.cos(np.linspace(0.0, 3.0 * math.pi, 400))
-    block, got = _step(ref, fast, t, np.full(400, 300.0), 40)
+    block, got = step(ref, fast, t, np.full(400, 300.0), 40)
     assert np.any(block.contact == -1) and got.contact_loss.any()
 
 
 def test_interleaving_with_advance_equals_advance_alone(gearset, basis20):
-    alone, mixed = _pair(gearset, basis20)
+    alone, mixed = twin_pair(gearset, basis20)
     rng = np.random.default_rng(5)
     rt, rs = gearset.rating.torque, gearset.rating.speed
     for i in range(12):
@@ -180,19 +118,19 @@ def test_interleaving_with_advance_equals_advance_alone(gearset, basis20):
         else:
             got = mixed.advance_windows(t, s, 50).values
         np.testing.assert_array_equal(got, expect)
-    _assert_same_state(alone, mixed)
+    assert_same_state(alone, mixed)
 
 
 def test_non_finite_results_are_guarded_like_advance(gearset):
     # Finite but absurd torques overflow the results: both paths replace the non-finite
     # series values (dynamic factor 1, the rest 0) and no NaN reaches the table.
-    ref, fast = _pair(gearset)
+    ref, fast = twin_pair(gearset)
     rs = gearset.rating.speed
     t = np.full(150, gearset.rating.torque)
     t[60:100] = 1e305          # root stress overflows (F_s ~ 3e306 N)
     t[100:] = 1e307            # F_s = inf: dynamic factor NaN, deflection NaN
     with np.errstate(over='ignore', invalid='ignore'):
-        block, got = _step(ref, fast, t, np.full(150, rs), 50)
+        block, got = step(ref, fast, t, np.full(150, rs), 50)
     np.testing.assert_array_equal(block.root_stress_pinion[60:], 0.0)
     np.testing.assert_array_equal(block.force_static[100:], 0.0)
     np.testing.assert_array_equal(block.dynamic_factor[100:], 1.0)
@@ -212,33 +150,30 @@ def test_non_finite_results_are_guarded_like_advance(gearset):
     (np.ones(50), np.r_[np.ones(49), -1e-3], 50, 'speed = -0.001'),
 ])
 def test_bad_input_raises_and_leaves_the_state(gearset, torque, speed, window, match):
-    ref, fast = _pair(gearset)
+    ref, fast = twin_pair(gearset)
     rt, rs = gearset.rating.torque, gearset.rating.speed
-    _step(ref, fast, np.full(50, rt), np.full(50, rs), 50)
-    before = _snapshot(fast)
+    step(ref, fast, np.full(50, rt), np.full(50, rs), 50)
+    before = snapshot(fast)
     with pytest.raises(ValueError, match=match):
         fast.advance_windows(torque, speed, window)
-    after = _snapshot(fast)
-    assert before[0] == after[0] and before[4:] == after[4:]
-    np.testing.assert_array_equal(before[1], after[1])
-    for x, y in zip(before[2], after[2]):
-        np.testing.assert_array_equal(x, y)
+    after = snapshot(fast)
+    assert_same_snapshot(before, after)
     # ... and the next good block still matches the reference exactly.
-    _step(ref, fast, np.full(100, rt), np.full(100, rs), 50)
+    step(ref, fast, np.full(100, rt), np.full(100, rs), 50)
 
 
 def test_lists_read_only_and_strided_inputs(gearset):
-    ref, fast = _pair(gearset)
+    ref, fast = twin_pair(gearset)
     rt, rs = gearset.rating.torque, gearset.rating.speed
     t = np.full(100, rt)
     s = np.full(100, rs)
     t.setflags(write=False)                              # e.g. np.frombuffer of a message
-    _step(ref, fast, t, s, 50)
+    step(ref, fast, t, s, 50)
     wide = np.full((100, 2), rs)
     block = ref.advance(list(t), wide[:, 0])
     got = fast.advance_windows(list(t), wide[:, 0], np.int64(25))   # strided, numpy int
     np.testing.assert_array_equal(got.values, window_values(block, 4))
-    _assert_same_state(ref, fast)
+    assert_same_state(ref, fast)
 
 
 @pytest.mark.parametrize('with_basis', [False, True])
@@ -246,12 +181,12 @@ def test_pair_model_ltca_fast_path_equals_advance(gearset, basis20, with_basis):
     # The loaded-tooth-contact pair model (stiffness_model ltca) through the pair kernel:
     # the fast path runs the same compiled kernel; through the mesh resonance with backlash.
     gs = gearset.with_model(stiffness_model='ltca', backlash=20e-6)
-    ref, fast = _pair(gs, basis20 if with_basis else None)
+    ref, fast = twin_pair(gs, basis20 if with_basis else None)
     assert fast.model.pairs is not None
     assert (fast.model.pair_participation is not None) == with_basis
     rt = gearset.rating.torque
     for n, rpm in ((150, 800.0), (1000, 6000.0), (50, 6000.0), (500, 3000.0)):
         t = rt * (1.0 + 0.5 * np.sin(np.arange(n) * 0.3))
-        block, _ = _step(ref, fast, t, np.full(n, rpm * math.pi / 30.0), 50)
+        block, _ = step(ref, fast, t, np.full(n, rpm * math.pi / 30.0), 50)
         np.testing.assert_array_equal(ref.state.pair_states, fast.state.pair_states)
     assert np.any(block.contact != 1)
