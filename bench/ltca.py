@@ -121,7 +121,7 @@ def ccx_position(exe, work, tag, gs, geom, s, sizes, torque, args, spring, reuse
 def twin_position(gs, comp, geom, phase, load):
     """gear_twin's LSTE (m) and pair loads {s: N} at a phase."""
     st = tc.pair_state(gs, comp, geom, np.array([phase]), [0])
-    d, f = tc.solve_contact(st.compliance, st.separation[0], load)
+    d, f, _ = tc.solve_loaded(st.compliance, st.separation[0], load, comp.contact, st.position)
     return float(d[0]), {float(sp): float(fj) for sp, fj in zip(st.position[0], f[0])}
 
 
@@ -171,7 +171,8 @@ def main(argv=None):
     print(f'slab t = {args.thickness * 1e3:.2f} mm: gear_twin basis ({args.preset}) in'
           f' {time.perf_counter() - t0:.1f} s; workdir {work}', flush=True)
     torque = gearset.rating.torque * args.thickness / gearset.pinion.face_width
-    k_mesh = 1.0 / float(np.mean(comp.own(np.linspace(0.0, geom.path_of_contact, 21))))
+    k_mesh = 1.0 / float(np.mean(comp.own(np.linspace(0.0, geom.path_of_contact, 21),
+                                          torque / rb1)))
     spring = SPRING_FRACTION * k_mesh * rb1 ** 2
     sizes = cs.SlabSizes(contact=args.contact_size, flank=args.flank_size)
     pb = geom.base_pitch

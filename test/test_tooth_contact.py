@@ -1,6 +1,7 @@
 """Loaded tooth contact: corner gap, relief, ISO 1328, contact solve, LTCA vs FE, PairTable."""
 
 from dataclasses import replace
+import itertools
 import math
 from pathlib import Path
 
@@ -226,6 +227,151 @@ def test_solve_contact_equals_quadratic_programme(paper, basis):
         gap = c[p] @ f[p] + np.where(np.isfinite(r[p]), r[p], 0.0) - delta[p]
         np.testing.assert_allclose(gap[act], 0.0, atol=1e-15)
         assert np.all(gap[np.isfinite(r[p]) & ~act] >= -1e-15)
+    assert np.allclose(f.sum(axis=1), w, rtol=1e-12)
+
+
+# -- the load-dependent line contact of the flanks -------------------------------------------
+
+def _weber_by_quadrature(e, nu, b, force, r_eq, h):
+    """
+    Flattening (m) of a half-plane between surface and depth h under the Hertz pressure.
+
+    Second route: the stresses on the load axis from Flamant's line-load solution integrated
+    over p(x) = p0 sqrt(1 - x^2 / a^2) (a from the Hertz theory of two cylinders), then the
+    plane-strain strain eps_z integrated over the depth, both by scipy quad.
+    """
+    from scipy.integrate import quad
+    e_star = e / (2.0 * (1.0 - nu ** 2))
+    q = force / b
+    a = math.sqrt(4.0 * q * r_eq / (math.pi * e_star))
+    p0 = 2.0 * q / (math.pi * a)
+
+    def stresses(z):
+        # Flamant: a line load P at x' gives on the axis sigma_z = -2 P z^3 / (pi rho^4),
+        # sigma_x = -2 P x'^2 z / (pi rho^4), rho^2 = x'^2 + z^2 (Johnson eq. 2.15); over the
+        # pressure with x' = a sin(t) (smooth integrand).
+        if z == 0.0:
+            return -p0, -p0
+
+        def kernel(t, which):
+            xp = a * math.sin(t)
+            load = p0 * a * math.cos(t) ** 2
+            rho4 = (xp * xp + z * z) ** 2
+            return -2.0 * load * (z ** 3 if which == 'z' else xp * xp * z) / (math.pi * rho4)
+        opts = dict(limit=400, epsabs=0.0, epsrel=1e-13)
+        half = 0.5 * math.pi
+        sz = 2.0 * quad(kernel, 0.0, half, args=('z',), **opts)[0]
+        sx = 2.0 * quad(kernel, 0.0, half, args=('x',), **opts)[0]
+        return sz, sx
+
+    def eps_z(z):
+        sz, sx = stresses(z)
+        sy = nu * (sz + sx)                        # plane strain
+        return (sz - nu * (sx + sy)) / e
+
+    return -quad(eps_z, 0.0, h, points=[a, 3 * a, 10 * a], limit=400, epsabs=0.0,
+                 epsrel=1e-12)[0]
+
+
+def test_line_contact_is_webers_flattening_of_both_teeth(paper):
+    geom = pair_geometry(paper)
+    lc = tc.LineContact.of(paper, geom)
+    e, nu, b = paper.material.youngs_modulus, paper.material.poisson_ratio, 0.02
+    w_rated = tc.rated_normal_force(paper, geom)
+    for s in (0.0, 0.37 * geom.path_of_contact, geom.path_of_contact):
+        l1, l2 = tc.roll_lengths(geom, s)
+        r_eq = l1 * l2 / (l1 + l2)
+        h1 = tc.centreline_depth(geom.pinion, l1)
+        h2 = tc.centreline_depth(geom.wheel, l2)
+        for force in (0.1 * w_rated, w_rated, 2.0 * w_rated):
+            ref = sum(_weber_by_quadrature(e, nu, b, force, r_eq, h) for h in (h1, h2))
+            assert float(lc.approach(s, force)) == pytest.approx(ref, rel=1e-7)
+            # Tangent against a central difference of the approach.
+            dfd = (lc.approach(s, force * 1.0001) - lc.approach(s, force * 0.9999)) \
+                / (2e-4 * force)
+            assert float(lc.tangent(s, force)) == pytest.approx(float(dfd), rel=1e-6)
+    # Log-nonlinear: softer per newton at lower load; the rated-load secant is 3-4 x the
+    # load-independent linearisation 4 (1 - nu^2) / (pi E b) the model had before.
+    c1 = lc.compliance(geom.pitch_point, w_rated)
+    assert lc.compliance(geom.pitch_point, 0.5 * w_rated) > 1.05 * c1
+    assert 3.0 < c1 / tc.hertz_compliance(paper.material, b) < 4.0
+    assert lc.approach(1e-3, 0.0) == 0.0
+    with pytest.raises(ValueError, match='LineContact.poisson_ratio'):
+        replace(lc, poisson_ratio=0.5)
+
+
+def test_centreline_depth_is_the_fe_probe_datum(paper):
+    from gear_twin.fe.static import _centreline_depth
+    geom = pair_geometry(paper)
+    for gear, gg in ((paper.pinion, geom.pinion), (paper.wheel, geom.wheel)):
+        for radius in np.linspace(gg.base_radius * 1.02, gg.tip_radius, 5):
+            dr = 1e-7
+            p0, p_lo, p_hi = prof.involute_flank(gear, np.array([radius, radius - dr,
+                                                                  radius + dr]))
+            t = p_hi - p_lo
+            n = np.array([t[1], -t[0]]) / np.hypot(*t)
+            n = n if np.dot(n, p0 - np.array([p0[0], 0.0])) > 0 else -n   # outward
+            ref = _centreline_depth(p0, n, (0.0, 0.0), 0.0)
+            roll = math.sqrt(radius ** 2 - gg.base_radius ** 2)
+            assert float(tc.centreline_depth(gg, roll)) == pytest.approx(ref, rel=1e-6)
+
+
+def _loaded_by_root_finding(c, r, w, lc, pos):
+    """
+    Second route for the nonlinear contact: every active set, scipy root on its equations.
+
+    Unknowns (F_A, delta): (C F)_j + w_j(F_j) + r_j = delta on A, sum F = W (scipy.optimize
+    root, hybr); the set whose solution has F > 0 and no overlap of the other pairs is kept.
+    """
+    from scipy.optimize import root
+    ok = np.flatnonzero(np.isfinite(r))
+    for size in range(1, ok.size + 1):
+        for sub in itertools.combinations(ok, size):
+            sub = list(sub)
+
+            def eqs(x):
+                f = np.zeros(r.size)
+                f[sub] = x[:-1] * w
+                res = (c @ f)[sub] + lc.approach(pos[sub], f[sub]) + r[sub] - x[-1] * 1e-6
+                return np.concatenate([res * 1e6, [f.sum() / w - 1.0]])
+            share = np.full(size, w / size)
+            guess = np.mean(r[sub] + np.diag(c)[sub] * share + lc.approach(pos[sub], share))
+            x0 = np.concatenate([np.full(size, 1.0 / size), [1e6 * guess]])
+            sol = root(eqs, x0, method='hybr', options={'xtol': 1e-14})
+            if not sol.success or np.any(sol.x[:-1] <= 0.0):
+                continue
+            f = np.zeros(r.size)
+            f[sub] = sol.x[:-1] * w
+            delta = sol.x[-1] * 1e-6
+            rest = [j for j in ok if j not in sub]
+            if np.all((c @ f)[rest] + r[rest] >= delta - 1e-13):
+                return delta, f
+    raise AssertionError('no consistent active set')
+
+
+def test_solve_loaded_equals_root_finding_per_active_set(paper, basis):
+    geom = pair_geometry(paper)
+    comp = tc.fe_compliance(basis, paper)
+    rng = np.random.default_rng(3)
+    ph = rng.uniform(0, 1, 10)
+    st = tc.pair_state(paper, comp, geom, ph, [0])
+    r = st.separation[0] + np.where(np.isfinite(st.separation[0]),
+                                    rng.uniform(-1e-6, 1e-6, (10, 4)), 0.0)
+    w = 1671.4
+    delta, f, ch = tc.solve_loaded(st.compliance, r, w, comp.contact, st.position)
+    for p in range(ph.size):
+        d_ref, f_ref = _loaded_by_root_finding(st.compliance[p], r[p], w, comp.contact,
+                                               st.position[p])
+        assert delta[p] == pytest.approx(d_ref, rel=1e-9)
+        np.testing.assert_allclose(f[p], f_ref, rtol=0, atol=1e-8 * w)
+        # The nonlinear conditions themselves, to 1e-10 of delta.
+        act = f[p] > 0.0
+        res = (st.compliance[p] @ f[p] + comp.contact.approach(st.position[p], f[p])
+               + np.where(np.isfinite(r[p]), r[p], 0.0) - delta[p])
+        assert np.max(np.abs(res[act])) < 1e-10 * delta[p]
+        np.testing.assert_allclose(ch[p][act] * f[p][act],
+                                   comp.contact.approach(st.position[p][act], f[p][act]),
+                                   rtol=1e-12)
     assert np.allclose(f.sum(axis=1), w, rtol=1e-12)
 
 

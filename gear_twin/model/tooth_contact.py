@@ -69,12 +69,130 @@ SAINSOT = {
     'Q': (-6.2042e-5, 9.0889e-3, -4.0964e-4, 7.8297e-3, -0.1472, 0.6904),
 }
 SHEAR_FACTOR = 1.2                  # shear energy factor of a rectangular section (-)
+CONTACT_TOLERANCE = 1e-10           # relative convergence of the nonlinear contact solve
+# Pairs that carry no load take the contact compliance at this fraction of the total load (the
+# secant -> inf as F -> 0, logarithmically): the start value of the nonlinear solve and the
+# stiffness of unloaded slots in the PairTable (which only matters once they touch).
+CONTACT_LOAD_FLOOR = 0.05
 
 
 def hertz_compliance(material, face_width):
-    """Linearised Hertzian compliance of one pair 4 (1 - nu^2) / (pi E b) (m/N)."""
+    """Linearised Hertzian compliance of one pair 4 (1 - nu^2) / (pi E b) (m/N), for reference."""
     e, nu = material.youngs_modulus, material.poisson_ratio
     return 4.0 * (1.0 - nu ** 2) / (math.pi * e * face_width)
+
+
+# ---------------------------------------------------------------------------------------------
+# Line contact of the two flanks (load dependent)
+
+def centreline_depth(gg, roll):
+    """
+    Distance (m) along the line of action from the contact point to the tooth's centre line.
+
+    The contact point at roll length L = r_b tan(alpha_c) lies half a tooth thickness, the
+    angle psi = s(r_c) / (2 r_c), off the centre line; the line of action (tangent to the base
+    circle at T) crosses the centre line where the polar angle from T is alpha_c - psi, so
+    h = r_b (tan(alpha_c) - tan(alpha_c - psi)). The datum of the FE unit-load deflection
+    (``fe.static.probe_points``) and of the beam of ``tooth_compliance``.
+    """
+    roll = np.asarray(roll, dtype=float)
+    rb = gg.base_radius
+    rc = np.hypot(rb, roll)
+    alpha_c = np.arctan2(roll, rb)
+    psi = 0.5 * gg.tooth_thickness(rc) / rc
+    return rb * (np.tan(alpha_c) - np.tan(alpha_c - psi))
+
+
+@dataclass(frozen=True)
+class LineContact:
+    """
+    Load-dependent approach of the two flanks of a pair, from the contact to the centre lines.
+
+    Both teeth are loaded by the Hertzian pressure of the line contact (Hertz half-width
+    a = sqrt(8 F R (1 - nu^2) / (pi E b)), 1 / R = 1 / rho1 + 1 / rho2 with rho the roll
+    lengths at s, same material both gears). The flattening of one tooth between its surface
+    and a point at depth h on the load axis is Weber's (1949) formula for a half-plane under
+    that pressure, the integral of the strain eps_z on the axis (Johnson, Contact Mechanics,
+    eq. 4.49 for the stresses), plane strain:
+
+        w(F, h) = 2 F (1 - nu^2) / (pi E b) [asinh(h / a) - nu / (1 - nu) m(h / a)],
+        m(x) = x (sqrt(1 + x^2) - x) = x / (sqrt(1 + x^2) + x)
+
+    (-> 2 F (1 - nu^2) / (pi E b) [ln(2 h / a) - nu / (2 (1 - nu))] for h >> a, Johnson 5.39,
+    Weber-Banaschek). h is the depth of the centre line (``centreline_depth``), the point where
+    the FE unit loads (``fe.static.probe_points``) and the beam of ``tooth_compliance`` take the
+    tooth deflection: the compliance of the pair is the bulk (FE or beam) deflection of the two
+    centre-line points plus w1 + w2, nothing counted twice. The FE unit load is a concentrated
+    line load whose own local field at the centre line differs from that of the Hertzian
+    pressure by O((a / h)^2) < 0.3 % of w (a <= 0.12 mm, h >= 1.2 mm at the rated load).
+    Outside the path the positions are clamped to its ends (the corner keeps the tip value).
+    """
+
+    youngs_modulus: float      # E (Pa)
+    poisson_ratio: float       # nu (-)
+    face_width: float          # b (m)
+    geom: object               # gear_twin.model.geometry.PairGeometry of the pair
+
+    def __post_init__(self):
+        for name, v, lo, hi in (('youngs_modulus', self.youngs_modulus, 1e9, 1e12),
+                                ('poisson_ratio', self.poisson_ratio, 0.0, 0.5),
+                                ('face_width', self.face_width, 1e-5, 10.0)):
+            if not (math.isfinite(v) and lo <= v < hi):
+                raise ValueError(f'LineContact.{name} = {v!r}: allowed [{lo:g}, {hi:g})')
+
+    @classmethod
+    def of(cls, gearset, geom):
+        """Return the LineContact of a gear set (its material, the narrower face width)."""
+        mat = gearset.material
+        b = min(gearset.pinion.face_width, gearset.wheel.face_width)
+        return cls(youngs_modulus=mat.youngs_modulus, poisson_ratio=mat.poisson_ratio,
+                   face_width=b, geom=geom)
+
+    def _at(self, s):
+        """Return (R (m), [h1, h2] (m)) at positions s clamped to the path."""
+        g = self.geom
+        x = np.clip(np.asarray(s, dtype=float), 0.0, g.path_of_contact)
+        l1, l2 = roll_lengths(g, x)
+        return (l1 * l2 / (l1 + l2),
+                [centreline_depth(g.pinion, l1), centreline_depth(g.wheel, l2)])
+
+    def half_width(self, s, force):
+        """Hertz half-width a (m) of the line contact at s under the pair force (N)."""
+        r_eq, _ = self._at(s)
+        e, nu = self.youngs_modulus, self.poisson_ratio
+        f = np.maximum(np.asarray(force, dtype=float), 0.0)
+        return np.sqrt(8.0 * f * r_eq * (1.0 - nu ** 2) / (math.pi * e * self.face_width))
+
+    def _terms(self, s, force):
+        """Return (2 (1 - nu^2) / (pi E b), [x_i = h_i / a]) with the force floored > 0."""
+        e, nu = self.youngs_modulus, self.poisson_ratio
+        f = np.maximum(np.asarray(force, dtype=float), 1e-300)
+        _, h = self._at(s)
+        a = self.half_width(s, f)
+        return 2.0 * (1.0 - nu ** 2) / (math.pi * e * self.face_width), [hi / a for hi in h]
+
+    def compliance(self, s, force):
+        """Secant contact compliance w(F) / F (m/N) of the pair at s under force F (N)."""
+        k, xs = self._terms(s, force)
+        q = self.poisson_ratio / (1.0 - self.poisson_ratio)
+        return k * sum(np.arcsinh(x) - q * x / (np.sqrt(1.0 + x * x) + x) for x in xs)
+
+    def approach(self, s, force):
+        """Approach w1 + w2 (m) of the two centre-line points under force F (N), 0 at F = 0."""
+        f = np.maximum(np.asarray(force, dtype=float), 0.0)
+        return np.where(f > 0.0, self.compliance(s, f) * f, 0.0)
+
+    def tangent(self, s, force):
+        """Tangent contact compliance dw / dF (m/N): with x = h / a ~ F^-1/2, g - x g' / 2."""
+        k, xs = self._terms(s, force)
+        q = self.poisson_ratio / (1.0 - self.poisson_ratio)
+        out = 0.0
+        for x in xs:
+            root = np.sqrt(1.0 + x * x)
+            g = np.arcsinh(x) - q * x / (root + x)
+            dg = 1.0 / root - q / (root * (root + x) ** 2)
+            out = out + g - 0.5 * x * dg
+        return k * out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -275,24 +393,28 @@ def tooth_deviations(gear):
 @dataclass(frozen=True)
 class PairCompliance:
     """
-    Compliance of a tooth pair along the path (m/N): per gear (no Hertz) on a grid of s.
+    Compliance of a tooth pair along the path (m/N): per gear (bulk) on a grid of s + contact.
 
-    ``gear`` (S, 2) tooth + body compliance of pinion and wheel at s_grid; ``cross`` (S,) the
-    deflection of the pair at s - p_b under a unit load at s (sum of both gears; 0 without a
-    basis); ``hertz`` per pair; ``source`` 'fe' | 'analytic'.
+    ``gear`` (S, 2) tooth + body compliance of pinion and wheel at s_grid (the deflection of
+    the centre-line points, no contact); ``cross`` (S,) the deflection of the pair at s - p_b
+    under a unit load at s (sum of both gears; 0 without a basis); ``contact`` the
+    load-dependent ``LineContact`` of the flanks; ``source`` 'fe' | 'analytic'.
     """
 
     s_grid: np.ndarray
     gear: np.ndarray
     cross: np.ndarray
-    hertz: float
+    contact: LineContact
     source: str
 
-    def own(self, s):
-        """Pair compliance (m/N) at positions s, clamped to the grid ends outside the path."""
+    def bulk(self, s):
+        """Tooth + body compliance (m/N) of both gears at s, clamped to the grid ends."""
         s = np.asarray(s, dtype=float)
-        c = sum(np.interp(s, self.s_grid, self.gear[:, g]) for g in range(2))
-        return c + self.hertz
+        return sum(np.interp(s, self.s_grid, self.gear[:, g]) for g in range(2))
+
+    def own(self, s, force):
+        """Secant pair compliance (m/N) at positions s under pair forces (N): bulk + contact."""
+        return self.bulk(s) + self.contact.compliance(s, force)
 
     def coupling(self, s_ahead):
         """
@@ -308,13 +430,13 @@ class PairCompliance:
         return np.interp(np.asarray(s_ahead, dtype=float), self.s_grid[ok], self.cross[ok])
 
 
-def fe_compliance(basis, gearset):
+def fe_compliance(basis, gearset, geom=None):
     """Return the PairCompliance of a ModalBasis's FE unit loads (compliance, cross)."""
-    b = min(gearset.pinion.face_width, gearset.wheel.face_width)
+    geom = geom if geom is not None else pair_geometry(gearset)
     cross = np.nan_to_num(np.asarray(basis.cross_compliance, dtype=float), nan=0.0).sum(axis=1)
     return PairCompliance(s_grid=np.asarray(basis.s_grid, dtype=float),
                           gear=np.asarray(basis.compliance, dtype=float), cross=cross,
-                          hertz=hertz_compliance(gearset.material, b), source='fe')
+                          contact=LineContact.of(gearset, geom), source='fe')
 
 
 def _sainsot(name, h_f, theta_f):
@@ -409,17 +531,16 @@ def analytic_compliance(gearset, geom=None, n_s=41):
     r2 = geom.contact_radius_wheel(s)
     c = np.stack([tooth_compliance(gearset.pinion, geom.pinion, gearset.material, r1),
                   tooth_compliance(gearset.wheel, geom.wheel, gearset.material, r2)], axis=1)
-    b = min(gearset.pinion.face_width, gearset.wheel.face_width)
     twist = (body_torsion_compliance(gearset.pinion, geom.pinion, gearset.material)
              + body_torsion_compliance(gearset.wheel, geom.wheel, gearset.material))
     return PairCompliance(s_grid=s, gear=c, cross=np.full_like(s, twist),
-                          hertz=hertz_compliance(gearset.material, b), source='analytic')
+                          contact=LineContact.of(gearset, geom), source='analytic')
 
 
 def pair_compliance(gearset, basis=None, geom=None):
     """Return the FE compliance when a basis is given, else the analytic one."""
     if basis is not None:
-        return fe_compliance(basis, gearset)
+        return fe_compliance(basis, gearset, geom)
     return analytic_compliance(gearset, geom)
 
 
@@ -433,7 +554,7 @@ class PairState:
     phase: np.ndarray          # (P,)
     position: np.ndarray       # (P, J)
     separation: np.ndarray     # (C, P, J), inf where the pair cannot touch
-    compliance: np.ndarray     # (P, J, J) m/N (diagonal: own; off-diagonal: body coupling)
+    compliance: np.ndarray     # (P, J, J) m/N bulk (diagonal: own; off-diagonal: coupling)
 
 
 def slot_positions(geom, phase):
@@ -479,12 +600,12 @@ def separations(gearset, geom, phase, cycles=None, max_gap=MAX_CORNER_GAP):
 
 
 def compliance_matrix(comp, geom, phase):
-    """Compliance matrices (P, J, J) m/N of the slots at phases (neighbours coupled)."""
+    """Bulk compliance matrices (P, J, J) m/N of the slots at phases (no contact term)."""
     s = slot_positions(geom, phase)
     n_p, n_j = s.shape
     c = np.zeros((n_p, n_j, n_j))
     idx = np.arange(n_j)
-    c[:, idx, idx] = comp.own(s)
+    c[:, idx, idx] = comp.bulk(s)
     for j in range(n_j - 1):
         x = comp.coupling(s[:, j + 1])          # slot j + 1 is one base pitch ahead of slot j
         c[:, j, j + 1] = x
@@ -565,6 +686,45 @@ def solve_contact(compliance, separation, load):
     return best_delta, np.maximum(best_f, 0.0)
 
 
+def solve_loaded(compliance, separation, load, contact, position, tol=CONTACT_TOLERANCE,
+                 max_iter=100):
+    """
+    Exact static contact with the load-dependent flank contact (``LineContact``).
+
+    compliance (P, J, J) m/N the bulk matrix (``compliance_matrix``), separation (P, J) m,
+    load W (scalar or (P,)) N, position (P, J) m. Solves F >= 0, sum F = W,
+    (C F)_j + w_j(F_j) + r_j = delta for loaded pairs and >= delta for the others, w_j the
+    approach of ``contact`` at the pair's own load (nonlinear in F_j). A fixed point on the
+    secant: the linear problem (``solve_contact``) with C + diag(w_j(F_j) / F_j) at the loads
+    of the previous iterate (pairs without load at CONTACT_LOAD_FLOOR W) until the loads change by
+    less than tol W and delta by less than tol delta; at the fixed point the secant of each
+    loaded pair is that of its own load, so the nonlinear conditions hold exactly. w is
+    monotone in F (dw/dF > 0), so the solution is unique; the iteration contracts by
+    |d ln c / d ln F| ~ 1 / (2 ln(2 h / a)) ~ 0.15 or less (typically 6-10 iterations).
+    Returns (delta (P,), forces (P, J), secant contact compliance (P, J) m/N at the loads).
+    Raises ValueError if it does not converge in max_iter iterations.
+    """
+    c = np.asarray(compliance, dtype=float)
+    r = np.asarray(separation, dtype=float)
+    n_p, n_j = r.shape
+    w = np.broadcast_to(np.asarray(load, dtype=float), (n_p,))
+    idx = np.arange(n_j)
+    f = np.broadcast_to(w[:, None] / n_j, (n_p, n_j))
+    delta = np.zeros(n_p)
+    floor = CONTACT_LOAD_FLOOR * w[:, None]
+    for _ in range(max_iter):
+        ch = contact.compliance(position, np.where(f > 0.0, f, floor))
+        cc = c.copy()
+        cc[:, idx, idx] += ch
+        d_new, f_new = solve_contact(cc, r, w)
+        done = (np.max(np.abs(f_new - f), axis=1) <= tol * w) & \
+            (np.abs(d_new - delta) <= tol * np.abs(d_new))
+        f, delta = f_new, d_new
+        if np.all(done):
+            return delta, f, contact.compliance(position, np.where(f > 0.0, f, floor))
+    raise ValueError(f'solve_loaded: no convergence to {tol:g} in {max_iter} iterations')
+
+
 @dataclass(frozen=True)
 class LtcaResult:
     """Static LTCA over one mesh cycle at several loads (arrays over loads L and phases P)."""
@@ -574,7 +734,7 @@ class LtcaResult:
     lste: np.ndarray           # (L, P) m, mesh deflection incl. separations (LSTE along LoA)
     forces: np.ndarray         # (L, P, J) N per slot
     position: np.ndarray       # (P, J) m
-    stiffness_tangent: np.ndarray   # (L, P) N/m: 1^T C_A^-1 1 of the pairs in contact
+    stiffness_tangent: np.ndarray   # (L, P) N/m: dW / d delta = 1^T C_A^-1 1 (loaded pairs)
     stiffness_secant: np.ndarray    # (L, P) N/m: W / (delta - min_j r_j)
     nlte: np.ndarray           # (P,) m: min_j r_j, the unloaded (kinematic) transmission error
     source: str                # 'fe' | 'analytic'
@@ -621,7 +781,9 @@ def ltca(gearset, basis=None, loads=None, n_phase=200, cycle=0, geom=None, comp=
     """
     Run the static LTCA over one mesh cycle (number ``cycle``) at the given total loads (N).
 
-    loads default: (0.25, 0.5, 1, 1.5, 2) x the rated F_bn. Returns an LtcaResult.
+    loads default: (0.25, 0.5, 1, 1.5, 2) x the rated F_bn. Returns an LtcaResult: the
+    nonlinear contact solve (``solve_loaded``) at each load; the tangent stiffness with the
+    tangent contact compliance dw/dF of the loaded pairs.
     """
     geom = geom if geom is not None else pair_geometry(gearset)
     comp = comp if comp is not None else pair_compliance(gearset, basis, geom)
@@ -633,11 +795,15 @@ def ltca(gearset, basis=None, loads=None, n_phase=200, cycle=0, geom=None, comp=
     r = st.separation[0]
     nlte = np.min(r, axis=1)
     lste, forces, kt, ks = [], [], [], []
+    idx = np.arange(st.position.shape[1])
     for w in loads:
-        d, f = solve_contact(st.compliance, r, w)
+        d, f, _ = solve_loaded(st.compliance, r, w, comp.contact, st.position)
         lste.append(d)
         forces.append(f)
-        kt.append(tangent_stiffness(st.compliance, f))
+        ct = st.compliance.copy()
+        f_t = np.maximum(f, CONTACT_LOAD_FLOOR * w)        # unloaded pairs: not used
+        ct[:, idx, idx] += comp.contact.tangent(st.position, f_t)
+        kt.append(tangent_stiffness(ct, f))
         ks.append(w / (d - nlte))
     return LtcaResult(phase=phase, loads=loads, lste=np.array(lste), forces=np.array(forces),
                       position=st.position, stiffness_tangent=np.array(kt),
@@ -739,17 +905,50 @@ def _interp_error(values, lo, hi):
     return np.abs(seg - (seg[0] + (seg[-1] - seg[0]) * w))
 
 
+def _without_deviations(gearset):
+    """Return the gear set with quality pattern 'none' on both gears (no ISO 1328 deviations)."""
+    from dataclasses import replace
+    out = gearset
+    for name in GEARS:
+        g = getattr(out, name)
+        if g.quality.pattern != 'none':
+            out = replace(out, **{name: replace(g, quality=replace(g.quality, pattern='none'))})
+    return out
+
+
+def design_loads(gearset, geom, comp, phase, load):
+    """Pair loads (P, J) N at phases under the total load (N): ``solve_loaded``, mesh cycle 0."""
+    st = pair_state(gearset, comp, geom, phase, [0])
+    _, f, _ = solve_loaded(st.compliance, st.separation[0], load, comp.contact, st.position)
+    return f
+
+
+def table_stiffness(comp, s, forces, load, c_s):
+    """
+    Pair stiffness k_j = 1 / (c_bulk(s_j) + w_j(F_j) / F_j - c_s) (N/m) of the PairTable.
+
+    The contact term is the secant of the pair's own load F_j at the design load (floored at
+    CONTACT_LOAD_FLOOR x load for pairs that carry none there): at that load the piecewise-
+    linear table reproduces the nonlinear LTCA (``solve_loaded``); at other loads it is the
+    linearisation of the contact about the design point.
+    """
+    f = np.maximum(np.asarray(forces, dtype=float), CONTACT_LOAD_FLOOR * float(load))
+    return 1.0 / (comp.bulk(s) + comp.contact.compliance(s, f) - c_s)
+
+
 def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
                    separation_tolerance=SEPARATION_TOLERANCE, max_gap=MAX_CORNER_GAP,
-                   n_fine=4096):
+                   n_fine=4096, load=None):
     """
     Return cell starts (P,) in [0, 1): as few cells as the stated tolerances allow.
 
     The exact breakpoints (a slot passing A, E, a relief start or the end of its corner zone)
     are always boundaries. Between them a cell is grown greedily over a fine grid of n_fine
     points per base pitch while, for every slot that can touch in it,
-    - the pair stiffness k_j = 1 / (c_jj - c_s) stays within stiffness_tolerance (relative) of
-      its value at the cell centre (what the table stores), and
+    - the pair stiffness k_j (``table_stiffness`` at the pair loads of the design load
+      ``load``, default the rated F_bn) stays within stiffness_tolerance (relative) of its
+      value at the cell centre (what the table stores; the centre's loads interpolated
+      between the fine points), and
     - the separation r_j stays within separation_tolerance (m) of its chord between the cell
       ends (the table is linear inside a cell), the tolerance growing in proportion beyond
       SEPARATION_REFERENCE (a corner 50 um away needs no nm accuracy). With ISO 1328
@@ -759,18 +958,12 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
     not checked: the fine grid (8.6 um of path at n_fine 1024 for this pair's base pitch /
     4096) is far finer than the curvature of k or r.
     """
-    from dataclasses import replace
-
     marks = _marks(gearset, geom, max_gap)
     bounds = np.concatenate([marks, [1.0]])
     c_s = series_compliance(comp) if _table_has_series() else 0.0
     lo_s, hi_s = _gap_limit(geom, -1, max_gap), _gap_limit(geom, +1, max_gap)
-    plain = gearset
-    for name in GEARS:
-        g = getattr(plain, name)
-        if g.quality.pattern != 'none':
-            quality = replace(g.quality, pattern='none')
-            plain = replace(plain, **{name: replace(g, quality=quality)})
+    load = rated_normal_force(gearset, geom) if load is None else float(load)
+    plain = _without_deviations(gearset)
     forms = []
     for which, name in enumerate(GEARS):
         dev = tooth_deviations(getattr(gearset, name))
@@ -783,8 +976,8 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
         s = slot_positions(geom, ph)                                 # (n + 1, J)
         mid_s = slot_positions(geom, 0.5 * (a + b))
         can = (mid_s >= lo_s) & (mid_s <= hi_s)                      # constant in the segment
-        own = comp.own(s)
-        k = 1.0 / (own - c_s)
+        f_fine = design_loads(plain, geom, comp, ph, load)           # (n + 1, J)
+        k = table_stiffness(comp, s, f_fine, load, c_s)
         r = separations(plain, geom, ph, [0], max_gap=np.inf)[0]     # (n + 1, J)
         r = np.where(can[None, :], r, 0.0)
         r = np.where(np.isfinite(r), r, 0.0)
@@ -802,7 +995,8 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
             # cell grows): bisection between e = i + 1 (always accepted) and n.
             def ok(e):
                 pc = 0.5 * (ph[i] + ph[e])
-                kc = 1.0 / (comp.own(slot_positions(geom, pc)) - c_s)
+                f_c = [np.interp(pc, ph, f_fine[:, j]) for j in range(f_fine.shape[1])]
+                kc = table_stiffness(comp, slot_positions(geom, pc), np.array(f_c), load, c_s)
                 dk = np.abs(k[i:e + 1] - kc) <= stiffness_tolerance * kc
                 if not np.all(dk[:, can]):
                     return False
@@ -836,10 +1030,13 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     corner gap + relief + deviations; inf outside the zone where the corner gap <= max_gap) and
     the position s_j. The body coupling (FE basis: the median cross compliance; analytic: the
     blank twist) is the table's series_compliance c_s, and k_j = 1 / (c_jj - c_s): the table
-    is load independent and reproduces the coupled LTCA (``solve_contact``) at every load up to
-    the variation of the cross compliance along the path. Deviations: lcm(z1, z2) cycles (the
-    stiffness is the same in all). ``torque`` (default the rated one) only labels the table
-    and is checked; ``iso`` is accepted for the dynamics' call signature and not used.
+    is piecewise linear in delta: the contact term of k_j is linearised (secant) at the pair's
+    own load share at the design ``torque`` (default the rated one; ``table_stiffness``,
+    loads of ``solve_loaded`` without deviations), so at that load the table reproduces the
+    nonlinear coupled LTCA up to the variation of the cross compliance along the path, and at
+    other loads it keeps the contact compliance of the design load. Deviations: lcm(z1, z2)
+    cycles (the stiffness is the same in all). ``iso`` is accepted for the dynamics' call
+    signature and not used.
     Cells: ``adaptive_cells`` with the given tolerances (default), or n_cells uniform cells plus
     the exact breakpoints (``table_cells``, the fine reference).
     """
@@ -850,8 +1047,9 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     torque = gearset.rating.torque if torque is None else float(torque)
     if not (math.isfinite(torque) and torque > 0.0):
         raise ValueError(f'pair_table: torque = {torque!r} N m must be finite and > 0')
+    load = torque / geom.pinion.base_radius
     cells = (adaptive_cells(gearset, geom, comp, stiffness_tolerance, separation_tolerance,
-                            max_gap) if n_cells is None
+                            max_gap, load=load) if n_cells is None
              else table_cells(gearset, geom, n_cells, max_gap))
     ends = np.concatenate([cells[1:], [1.0]])
     mids = 0.5 * (cells + ends)
@@ -868,9 +1066,9 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     # Pair stiffness at the cell centre, without the body compliance common to all pairs.
     c_s = series_compliance(comp)
     n_p, n_j = s_mid.shape
-    own = comp.own(s_mid)                                                # (P, J)
     series = _table_has_series()
-    k = 1.0 / (own - c_s) if series else 1.0 / own
+    f_mid = design_loads(_without_deviations(gearset), geom, comp, mids, load)   # (P, J)
+    k = table_stiffness(comp, s_mid, f_mid, load, c_s if series else 0.0)
     k = np.where(can, k, 0.0)
     stiff = np.broadcast_to(k.T[None], (n_c, n_j, n_p))
     extra = {'series_compliance': c_s} if series else {}
