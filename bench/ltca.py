@@ -149,6 +149,8 @@ def main(argv=None):
                     help='initial overlap (m) of the flanks along the line of action')
     ap.add_argument('--refine-positions', default='',
                     help='comma-separated position indices to repeat with the sizes halved')
+    ap.add_argument('--contact', default='plane-stress', choices=('plane-stress', 'plane-strain'),
+                    help="state of gear_twin's line-contact term on the slab (see the docstring)")
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--workdir', default=None)
     ap.add_argument('--reuse', action='store_true',
@@ -168,6 +170,8 @@ def main(argv=None):
     t0 = time.perf_counter()
     basis, _ = build_basis(gs, args.preset, 2, n_modes=2, config_path=args.config)
     comp = tc.fe_compliance(basis, gs)
+    comp = replace(comp, contact=replace(comp.contact,
+                                         plane_strain=args.contact == 'plane-strain'))
     print(f'slab t = {args.thickness * 1e3:.2f} mm: gear_twin basis ({args.preset}) in'
           f' {time.perf_counter() - t0:.1f} s; workdir {work}', flush=True)
     torque = gearset.rating.torque * args.thickness / gearset.pinion.face_width

@@ -15,14 +15,16 @@ pinion:
   dedendum_coefficient: 1.25    # ASSUMPTION: h_fP = 1.25 m
   root_fillet_coefficient: 0.38 # ASSUMPTION: rack tip radius rho_fP = 0.38 m
   extra_inertia: 0.0            # the paper's J are those of the gears alone
-  # ASSUMPTION: design-load tip relief (not in the paper). C_a = 2.5 um on both gears, linear,
+  # ASSUMPTION: design-load tip relief (not in the paper). C_a = 3.5 um on both gears, linear,
   # long relief (from the single-contact point to the tip): the C_a that minimises the loaded
-  # static transmission error at the rated torque (gear_twin_ltca with the coarse FE basis:
-  # LSTE p-p 0.25 um against 1.19 um unmodified). Smaller than ISO's rule of thumb
-  # F_bn / (b c') = 6.3 um: about 40 % of this pair's mesh compliance is the twist of the solid
-  # blanks, common to all teeth, which needs no relief.
+  # static transmission error at the rated torque (tooth_contact.relief_chart in 0.1 um steps,
+  # coarse FE basis, load-dependent flank contact: LSTE p-p 0.29 um against 1.72 um
+  # unmodified; it was 2.5 um with the former load-independent Hertz term, a stiffer pair).
+  # Smaller than ISO's rule of thumb F_bn / (b c') = 6.3 um: 2.4e-9 of the 4.0e-9 m/N mean mesh
+  # compliance (unmodified, rated load) is the twist of the solid blanks, common to all teeth,
+  # which needs no relief.
   profile_modification:
-    tip_relief: 2.5e-6
+    tip_relief: 3.5e-6
     shape: linear
   quality:
     grade: 6                    # ASSUMPTION: ISO 1328-1 grade 6 (the K_v rating uses the same)
@@ -39,7 +41,7 @@ wheel:
   root_fillet_coefficient: 0.38
   extra_inertia: 0.0
   profile_modification:         # ASSUMPTION: the same design-load tip relief as the pinion
-    tip_relief: 2.5e-6
+    tip_relief: 3.5e-6
     shape: linear
   quality:
     grade: 6

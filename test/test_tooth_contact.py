@@ -232,16 +232,17 @@ def test_solve_contact_equals_quadratic_programme(paper, basis):
 
 # -- the load-dependent line contact of the flanks -------------------------------------------
 
-def _weber_by_quadrature(e, nu, b, force, r_eq, h):
+def _weber_by_quadrature(e, nu, b, force, r_eq, h, plane_strain=True):
     """
     Flattening (m) of a half-plane between surface and depth h under the Hertz pressure.
 
     Second route: the stresses on the load axis from Flamant's line-load solution integrated
     over p(x) = p0 sqrt(1 - x^2 / a^2) (a from the Hertz theory of two cylinders), then the
-    plane-strain strain eps_z integrated over the depth, both by scipy quad.
+    strain eps_z (plane strain, or plane stress sigma_y = 0) integrated over the depth, both by
+    scipy quad.
     """
     from scipy.integrate import quad
-    e_star = e / (2.0 * (1.0 - nu ** 2))
+    e_star = e / (2.0 * (1.0 - nu ** 2)) if plane_strain else 0.5 * e
     q = force / b
     a = math.sqrt(4.0 * q * r_eq / (math.pi * e_star))
     p0 = 2.0 * q / (math.pi * a)
@@ -266,7 +267,7 @@ def _weber_by_quadrature(e, nu, b, force, r_eq, h):
 
     def eps_z(z):
         sz, sx = stresses(z)
-        sy = nu * (sz + sx)                        # plane strain
+        sy = nu * (sz + sx) if plane_strain else 0.0
         return (sz - nu * (sx + sy)) / e
 
     return -quad(eps_z, 0.0, h, points=[a, 3 * a, 10 * a], limit=400, epsabs=0.0,
@@ -290,6 +291,9 @@ def test_line_contact_is_webers_flattening_of_both_teeth(paper):
             dfd = (lc.approach(s, force * 1.0001) - lc.approach(s, force * 0.9999)) \
                 / (2e-4 * force)
             assert float(lc.tangent(s, force)) == pytest.approx(float(dfd), rel=1e-6)
+        ref = sum(_weber_by_quadrature(e, nu, b, w_rated, r_eq, h, False) for h in (h1, h2))
+        thin = replace(lc, plane_strain=False)
+        assert float(thin.approach(s, w_rated)) == pytest.approx(ref, rel=1e-7)
     # Log-nonlinear: softer per newton at lower load; the rated-load secant is 3-4 x the
     # load-independent linearisation 4 (1 - nu^2) / (pi E b) the model had before.
     c1 = lc.compliance(geom.pitch_point, w_rated)
@@ -382,11 +386,14 @@ def test_fe_and_analytic_compliance_agree(paper, basis):
     fe = tc.fe_compliance(basis, paper)
     an = tc.analytic_compliance(paper, geom)
     s = np.linspace(0.0, geom.path_of_contact, 9)
-    ratio = an.own(s) / fe.own(s)
-    # Measured 1.10-1.11 (coarse tet10 basis; plane-stress beam): the two methods within 15 %,
-    # and the same shape along the path (ratio flat within 2 %).
+    ratio = an.bulk(s) / fe.bulk(s)
+    # Measured 1.11-1.12 (coarse tet10 basis; plane-stress beam): the two methods within 15 %,
+    # and the same shape along the path (ratio flat within 2 %); with the shared contact term
+    # at the rated load the pair compliances 1.09-1.10.
     assert np.all((ratio > 0.95) & (ratio < 1.15)), ratio
     assert np.ptp(ratio) < 0.02 * ratio.mean(), ratio
+    own = an.own(s, 1671.4) / fe.own(s, 1671.4)
+    assert np.all((own > 1.0) & (own < ratio)), own
     # Blank twist (closed form) against the FE cross compliance: same order, FE larger (the
     # fixed bore and the tooth-root region of the rim, not only the disc).
     assert 0.5 < an.cross[0] / tc.series_compliance(fe) < 1.0
@@ -401,9 +408,17 @@ def test_unmodified_ltca_stiffness_equals_fe_mesh_stiffness_curve(plain, basis):
     geom = pair_geometry(plain)
     w = tc.rated_normal_force(plain, geom)
     res = tc.ltca(plain, basis, loads=[w], n_phase=400)
-    fe = mesh_stiffness_curve(basis.s_grid, basis.compliance, basis.cross_compliance,
-                              geom.base_pitch, geom.path_of_contact,
-                              tc.hertz_compliance(plain.material, 0.02), n_phase=400)
+    # The same contact compliance on both routes: the FE curve (linear, two pairs on the
+    # theoretical path) gets the flank contact's secant at the load each position carries in
+    # the LTCA (slot 1 on the first base pitch, slot 2 beyond it).
+    comp = tc.fe_compliance(basis, plain, geom)
+    s_g = basis.s_grid
+    first = s_g < geom.base_pitch
+    load = np.where(first, np.interp(s_g / geom.base_pitch, res.phase, res.forces[0, :, 1]),
+                    np.interp(s_g / geom.base_pitch - 1.0, res.phase, res.forces[0, :, 2]))
+    contact = comp.contact.compliance(s_g, load)
+    fe = mesh_stiffness_curve(s_g, basis.compliance, basis.cross_compliance,
+                              geom.base_pitch, geom.path_of_contact, contact, n_phase=400)
     k = res.stiffness_secant[0]
     assert k.mean() == pytest.approx(fe.stiffness.mean(), rel=0.02)
     # Pointwise where the contact is that of the theoretical path (no extended contact) and
@@ -458,10 +473,22 @@ def test_pair_table_static_equals_ltca_without_coupling(paper):
     both = np.isfinite(r_t) & np.isfinite(r)
     assert both.sum() > 0.9 * np.isfinite(r_t).sum()
     assert np.max(np.abs(r_t[both] - r[both])) < 2e-9
+    # The table is the contact linearised at the design loads (the nonlinear LTCA's): the
+    # linear LTCA with that secant gives the same solution.
+    s = tc.slot_positions(geom, mids)
+    f_design = tc.design_loads(paper, geom, comp, mids, w)
     c = tc.compliance_matrix(comp, geom, mids)
+    idx = np.arange(4)
+    c[:, idx, idx] += comp.contact.compliance(s, np.maximum(f_design,
+                                                            tc.CONTACT_LOAD_FLOOR * w))
     d_l, f_l = tc.solve_contact(c, r_t, w)
     np.testing.assert_allclose(d_t, d_l, rtol=1e-9)
     np.testing.assert_allclose(f_t, f_l, atol=1e-6 * w)
+    # ... and the nonlinear LTCA itself, up to the table's separation chords (2 nm).
+    d_n, f_n, _ = tc.solve_loaded(tc.compliance_matrix(comp, geom, mids), r, w, comp.contact,
+                                  s)
+    assert np.max(np.abs(d_t - d_n)) < 3e-9
+    assert np.max(np.abs(f_t - f_n)) < 2e-3 * w
     # The kernel's own helper gives the same deflection.
     np.testing.assert_allclose([tab.static_deflection(w, p) for p in mids], d_t, rtol=1e-12)
 
@@ -493,7 +520,8 @@ def test_pair_table_layout_and_deviation_cycles(paper):
     assert np.all(tab.phase[fin] > 0.5)
     s0 = tab.position[0, fin, 0]
     np.testing.assert_allclose(tab.separation[0, 0, fin, 0],
-                               tc.corner_gap(geom, s0) + 2.5e-6, rtol=1e-12)
+                               tc.corner_gap(geom, s0)
+                               + paper.wheel.profile_modification.tip_relief, rtol=1e-12)
     np.testing.assert_allclose(tab.position[1, :, 0], tab.phase * geom.base_pitch)
     gs = replace(paper, wheel=replace(paper.wheel, quality=replace(
         paper.wheel.quality, pattern='worst')))
@@ -591,7 +619,7 @@ def test_adaptive_cells_hold_the_lste_and_load_sharing_of_the_fine_table(paper, 
         a, b = tab.phase[p], tab.cell_end[p]
         x = np.linspace(a, b, 41)
         s = tc.slot_positions(geom, x)
-        k_exact = 1.0 / (comp.own(s) - c_s)
+        k_exact = tc.table_stiffness(comp, s, tc.design_loads(paper, geom, comp, x, w), w, c_s)
         r_exact = tc.separations(paper, geom, x, [0], max_gap=np.inf)[0]
         for j in range(tab.n_slots):
             if not np.isfinite(tab.separation[0, j, p, 0]):

@@ -119,7 +119,8 @@ class LineContact:
         m(x) = x (sqrt(1 + x^2) - x) = x / (sqrt(1 + x^2) + x)
 
     (-> 2 F (1 - nu^2) / (pi E b) [ln(2 h / a) - nu / (2 (1 - nu))] for h >> a, Johnson 5.39,
-    Weber-Banaschek). h is the depth of the centre line (``centreline_depth``), the point where
+    Weber-Banaschek). Plane stress (``plane_strain`` False, a slab thin against h: sigma_z = 0
+    through the face width): E, nu in place of E / (1 - nu^2), nu / (1 - nu), in a as well. h is the depth of the centre line (``centreline_depth``), the point where
     the FE unit loads (``fe.static.probe_points``) and the beam of ``tooth_compliance`` take the
     tooth deflection: the compliance of the pair is the bulk (FE or beam) deflection of the two
     centre-line points plus w1 + w2, nothing counted twice. The FE unit load is a concentrated
@@ -132,6 +133,7 @@ class LineContact:
     poisson_ratio: float       # nu (-)
     face_width: float          # b (m)
     geom: object               # gear_twin.model.geometry.PairGeometry of the pair
+    plane_strain: bool = True  # False: plane stress (a slab thin against the depth h)
 
     def __post_init__(self):
         for name, v, lo, hi in (('youngs_modulus', self.youngs_modulus, 1e9, 1e12),
@@ -141,12 +143,19 @@ class LineContact:
                 raise ValueError(f'LineContact.{name} = {v!r}: allowed [{lo:g}, {hi:g})')
 
     @classmethod
-    def of(cls, gearset, geom):
+    def of(cls, gearset, geom, plane_strain=True):
         """Return the LineContact of a gear set (its material, the narrower face width)."""
         mat = gearset.material
         b = min(gearset.pinion.face_width, gearset.wheel.face_width)
         return cls(youngs_modulus=mat.youngs_modulus, poisson_ratio=mat.poisson_ratio,
-                   face_width=b, geom=geom)
+                   face_width=b, geom=geom, plane_strain=bool(plane_strain))
+
+    def _elastic(self):
+        """Return (E', nu'): plane strain E / (1 - nu^2), nu / (1 - nu); plane stress E, nu."""
+        e, nu = self.youngs_modulus, self.poisson_ratio
+        if self.plane_strain:
+            return e / (1.0 - nu ** 2), nu / (1.0 - nu)
+        return e, nu
 
     def _at(self, s):
         """Return (R (m), [h1, h2] (m)) at positions s clamped to the path."""
@@ -159,22 +168,21 @@ class LineContact:
     def half_width(self, s, force):
         """Hertz half-width a (m) of the line contact at s under the pair force (N)."""
         r_eq, _ = self._at(s)
-        e, nu = self.youngs_modulus, self.poisson_ratio
+        e1, _ = self._elastic()
         f = np.maximum(np.asarray(force, dtype=float), 0.0)
-        return np.sqrt(8.0 * f * r_eq * (1.0 - nu ** 2) / (math.pi * e * self.face_width))
+        return np.sqrt(8.0 * f * r_eq / (math.pi * e1 * self.face_width))
 
     def _terms(self, s, force):
-        """Return (2 (1 - nu^2) / (pi E b), [x_i = h_i / a]) with the force floored > 0."""
-        e, nu = self.youngs_modulus, self.poisson_ratio
+        """Return (2 / (pi E' b), nu', [x_i = h_i / a]) with the force floored > 0."""
+        e1, q = self._elastic()
         f = np.maximum(np.asarray(force, dtype=float), 1e-300)
         _, h = self._at(s)
         a = self.half_width(s, f)
-        return 2.0 * (1.0 - nu ** 2) / (math.pi * e * self.face_width), [hi / a for hi in h]
+        return 2.0 / (math.pi * e1 * self.face_width), q, [hi / a for hi in h]
 
     def compliance(self, s, force):
         """Secant contact compliance w(F) / F (m/N) of the pair at s under force F (N)."""
-        k, xs = self._terms(s, force)
-        q = self.poisson_ratio / (1.0 - self.poisson_ratio)
+        k, q, xs = self._terms(s, force)
         return k * sum(np.arcsinh(x) - q * x / (np.sqrt(1.0 + x * x) + x) for x in xs)
 
     def approach(self, s, force):
@@ -184,8 +192,7 @@ class LineContact:
 
     def tangent(self, s, force):
         """Tangent contact compliance dw / dF (m/N): with x = h / a ~ F^-1/2, g - x g' / 2."""
-        k, xs = self._terms(s, force)
-        q = self.poisson_ratio / (1.0 - self.poisson_ratio)
+        k, q, xs = self._terms(s, force)
         out = 0.0
         for x in xs:
             root = np.sqrt(1.0 + x * x)
