@@ -5,9 +5,14 @@ The check is made on a *slab* of the paper's gear pair: the same teeth, blanks a
 thin face width t (``--thickness``, default 3 mm = 1 module, free faces) and the rated load per
 unit face width (torque T t / b). Both sides solve that same 3D body:
 
-- gear_twin: its own FE basis of the slab (``build_basis``, preset ``--preset``: tooth and body
-  compliance from its FE unit loads, cross compliance between pairs) and its closed-form Hertz
-  compliance, the LTCA of ``tooth_contact`` (pair_state + solve_contact) at each phase;
+- gear_twin: its own FE basis of the slab (``build_basis``, preset ``--preset``, default
+  ``paper``: tooth and body compliance from its FE unit loads, cross compliance between pairs)
+  and its load-dependent line contact of the flanks (``tooth_contact.LineContact``, Weber's
+  flattening to the tooth centre lines), the nonlinear LTCA of ``tooth_contact`` (pair_state +
+  solve_loaded) at each phase. The contact term is taken in plane stress on the slab
+  (``--contact``): the CalculiX slab is one layer of wedges, quadratic through the thickness,
+  so its through-thickness strain is uniform and the free faces make it a plane-stress model
+  (the 20 mm gears of the twin use plane strain);
 - CalculiX: ``gear_twin.fe.contact_slab``, an independent transverse mesh with gmsh, refined to
   ``--contact-size`` at every contact point and ``--flank-size`` on the flanks in mesh, extruded
   into one layer of 15-node wedges; *CONTACT PAIR surface to surface (frictionless, linear
@@ -136,7 +141,7 @@ def main(argv=None):
     """Run the benchmark and print the result line last."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     ap.add_argument('--config', default=str(config_path('paper_gearset.yaml')))
-    ap.add_argument('--preset', default='medium', choices=('coarse', 'medium', 'paper'),
+    ap.add_argument('--preset', default='paper', choices=('coarse', 'medium', 'paper'),
                     help="gear_twin's FE basis of the slab")
     ap.add_argument('--positions', type=int, default=5)
     ap.add_argument('--thickness', type=float, default=3.0e-3, help='slab face width (m)')

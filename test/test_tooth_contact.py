@@ -259,7 +259,7 @@ def _weber_by_quadrature(e, nu, b, force, r_eq, h, plane_strain=True):
             load = p0 * a * math.cos(t) ** 2
             rho4 = (xp * xp + z * z) ** 2
             return -2.0 * load * (z ** 3 if which == 'z' else xp * xp * z) / (math.pi * rho4)
-        opts = dict(limit=400, epsabs=0.0, epsrel=1e-13)
+        opts = {'limit': 400, 'epsabs': 0.0, 'epsrel': 1e-13}
         half = 0.5 * math.pi
         sz = 2.0 * quad(kernel, 0.0, half, args=('z',), **opts)[0]
         sx = 2.0 * quad(kernel, 0.0, half, args=('x',), **opts)[0]
@@ -310,8 +310,8 @@ def test_centreline_depth_is_the_fe_probe_datum(paper):
     for gear, gg in ((paper.pinion, geom.pinion), (paper.wheel, geom.wheel)):
         for radius in np.linspace(gg.base_radius * 1.02, gg.tip_radius, 5):
             dr = 1e-7
-            p0, p_lo, p_hi = prof.involute_flank(gear, np.array([radius, radius - dr,
-                                                                  radius + dr]))
+            radii = np.array([radius, radius - dr, radius + dr])
+            p0, p_lo, p_hi = prof.involute_flank(gear, radii)
             t = p_hi - p_lo
             n = np.array([t[1], -t[0]]) / np.hypot(*t)
             n = n if np.dot(n, p0 - np.array([p0[0], 0.0])) > 0 else -n   # outward
@@ -325,7 +325,8 @@ def _loaded_by_root_finding(c, r, w, lc, pos):
     Second route for the nonlinear contact: every active set, scipy root on its equations.
 
     Unknowns (F_A, delta): (C F)_j + w_j(F_j) + r_j = delta on A, sum F = W (scipy.optimize
-    root, hybr); the set whose solution has F > 0 and no overlap of the other pairs is kept.
+    root, hybr, residual < 1e-15 m); the set whose solution has F > 0 and no overlap of the
+    other pairs is kept.
     """
     from scipy.optimize import root
     ok = np.flatnonzero(np.isfinite(r))
@@ -341,8 +342,8 @@ def _loaded_by_root_finding(c, r, w, lc, pos):
             share = np.full(size, w / size)
             guess = np.mean(r[sub] + np.diag(c)[sub] * share + lc.approach(pos[sub], share))
             x0 = np.concatenate([np.full(size, 1.0 / size), [1e6 * guess]])
-            sol = root(eqs, x0, method='hybr', options={'xtol': 1e-14})
-            if not sol.success or np.any(sol.x[:-1] <= 0.0):
+            sol = root(eqs, x0, method='hybr', options={'xtol': 1e-13})
+            if np.max(np.abs(sol.fun)) > 1e-9 or np.any(sol.x[:-1] <= 0.0):
                 continue
             f = np.zeros(r.size)
             f[sub] = sol.x[:-1] * w

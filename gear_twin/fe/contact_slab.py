@@ -2,7 +2,8 @@
 A contact-refined slab of the gear pair for a CalculiX loaded-contact check of the LTCA.
 
 The loaded tooth contact of gear_twin (``gear_twin.model.tooth_contact``) takes each tooth's
-compliance from FE unit loads and the contact (Hertz) compliance from a closed form. An independent
+compliance from FE unit loads and the flank contact from a closed form (Weber's load-dependent
+flattening of both teeth to their centre lines, ``tooth_contact.LineContact``). An independent
 check is a static FE run where the teeth really touch: the flanks meet along a line, the Hertzian
 contact band is ~0.2 mm wide at the rated load, and a penalty contact resolves that only with
 elements much smaller than the band on both flanks. A 3D mesh of the 20 mm wide gears with such

@@ -10,12 +10,17 @@ theoretical path (0 <= s <= g_alpha) and its recess extension (s > g_alpha: the 
 corner), slot 3 the far recess zone.
 
 Per pair:
-- **Compliance** c_j(s) = c_pinion(s) + c_wheel(s) + c_hertz (m/N): tooth bending, shear,
-  axial compression, fillet/foundation and body, from the FE unit loads the modal basis holds
-  (``fe_compliance``) or, without a basis, from the potential-energy method
+- **Compliance** c_j(s, F_j) = c_pinion(s) + c_wheel(s) + w(s, F_j) / F_j (m/N): tooth
+  bending, shear, axial compression, fillet/foundation and body, from the FE unit loads the
+  modal basis holds (``fe_compliance``) or, without a basis, from the potential-energy method
   (``analytic_compliance``: Yang-Lin / Tian beam energies over the generated tooth outline,
-  Sainsot's fillet foundation, the blank twist). Hertz: the load-independent linearised
-  4 (1 - nu^2) / (pi E b) both routes share. Neighbouring pairs are coupled by the body
+  Sainsot's fillet foundation, the blank twist), both the deflection of the tooth centre-line
+  points on the line of action; plus the flank contact ``LineContact``, Weber's flattening of
+  both teeth between the contact and those centre lines under the Hertzian pressure of the
+  pair's own load (logarithmic in F_j), which both routes share. The FE unit loads are
+  evaluated at the centre line, 1.2-3.1 mm from the load, outside its near field: halving the
+  slab basis's element size changes them by < 1 % (measured, bench/ltca.py's slab), so they
+  carry no mesh-dependent indentation to remove. Neighbouring pairs are coupled by the body
   (``cross_compliance`` of the basis; the blank twist of the analytic route).
   Outside the theoretical path the corner-loaded tooth keeps its tip value and the flank-loaded
   tooth its value at the end of the path (the basis has no load positions beyond it).
@@ -25,15 +30,17 @@ Per pair:
   (``relief``) and the ISO 1328 pitch and profile deviations of the two teeth of the pair
   (``tooth_deviations``; per tooth, so a table with deviations holds lcm(z1, z2) mesh cycles).
 
-The static solve (``solve_contact``) finds the mesh deflection delta and the pair loads F_j >= 0
-with sum F_j = W and (C F)_j + r_j = delta where F_j > 0, >= delta where F_j = 0 (a linear
-complementarity problem, solved exactly by enumerating the active sets of the <= 4 slots).
+The static solve (``solve_loaded``) finds the mesh deflection delta and the pair loads F_j >= 0
+with sum F_j = W and (C F)_j + w_j(F_j) + r_j = delta where F_j > 0, >= delta where F_j = 0:
+a fixed point on the contact secant around the exact linear complementarity solve
+(``solve_contact``, all active sets of the <= 4 slots), converged to 1e-10.
 delta over the mesh cycle is the loaded static transmission error (LSTE) along the line of action;
-W / (delta - min_j r_j) the secant and 1^T C_A^-1 1 the tangent (load-dependent) mesh stiffness.
+W / (delta - min_j r_j) the secant and 1^T C_A^-1 1 (with dw/dF) the tangent mesh stiffness.
 
 ``pair_table`` gives the ``PairTable`` the dynamics integrate: F = sum k_j max(0, delta - c_s F
 - r_j), the coupling being a body compliance c_s common to all pairs (``series_compliance``, the
-blank twist between bore and rim) in series with the pair stiffnesses k_j = 1 / (c_jj - c_s).
+blank twist between bore and rim) in series with the pair stiffnesses k_j = 1 / (c_jj - c_s),
+the contact term linearised at each pair's load at the table's design torque.
 
 All SI (m, N, rad). No ROS imports.
 """
@@ -119,13 +126,14 @@ class LineContact:
         m(x) = x (sqrt(1 + x^2) - x) = x / (sqrt(1 + x^2) + x)
 
     (-> 2 F (1 - nu^2) / (pi E b) [ln(2 h / a) - nu / (2 (1 - nu))] for h >> a, Johnson 5.39,
-    Weber-Banaschek). Plane stress (``plane_strain`` False, a slab thin against h: sigma_z = 0
-    through the face width): E, nu in place of E / (1 - nu^2), nu / (1 - nu), in a as well. h is the depth of the centre line (``centreline_depth``), the point where
-    the FE unit loads (``fe.static.probe_points``) and the beam of ``tooth_compliance`` take the
-    tooth deflection: the compliance of the pair is the bulk (FE or beam) deflection of the two
-    centre-line points plus w1 + w2, nothing counted twice. The FE unit load is a concentrated
-    line load whose own local field at the centre line differs from that of the Hertzian
-    pressure by O((a / h)^2) < 0.3 % of w (a <= 0.12 mm, h >= 1.2 mm at the rated load).
+    Weber-Banaschek). Plane stress (``plane_strain`` False, a slab thin against h, no normal
+    stress across the face width): E, nu in place of E / (1 - nu^2), nu / (1 - nu), in a too.
+    h is the depth of the centre line (``centreline_depth``), where the FE unit loads
+    (``fe.static.probe_points``) and the beam of ``tooth_compliance`` take the tooth
+    deflection: the pair compliance is the bulk (FE or beam) deflection of the two centre-line
+    points plus (w1 + w2) / F, nothing counted twice. The FE unit load is a concentrated line
+    load; its own field at the centre line differs from that of the Hertzian pressure by
+    O((a / h)^2), < 0.3 % of w (a <= 0.12 mm, h >= 1.2 mm at the rated load).
     Outside the path the positions are clamped to its ends (the corner keeps the tip value).
     """
 
