@@ -224,8 +224,9 @@ def main(argv=None):
     a, b = np.array(a), np.array(b)
     pp_a, pp_b = float(np.ptp(a)), float(np.ptp(b))
     diff = float(np.max(np.abs((a - a.mean()) - (b - b.mean()))) / pp_b * 100.0)
-    print(f'mean LSTE: twin {a.mean() * 1e6:.4f} um, ccx {b.mean() * 1e6:.4f} um (offset removed'
-          ' in lste_diff_pct: constant local contact compliance of the two models)')
+    print(f'mean LSTE: twin {a.mean() * 1e6:.4f} um, ccx {b.mean() * 1e6:.4f} um'
+          f' ({(a.mean() / b.mean() - 1.0) * 100:+.2f} %; lste_diff_pct compares the shapes,'
+          ' the mean removed)')
     print(f'load sharing: max |share ccx - share twin| = {share_err * 100:.2f} % of the load')
     print(f'penalty penetration (Hertz p0 / K): {min(pen) * 1e9:.2f} .. {max(pen) * 1e9:.2f} nm'
           f' ({(max(pen) - min(pen)) / pp_b * 100:.2f} % of the ccx LSTE p-p)')
