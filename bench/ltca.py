@@ -25,7 +25,7 @@ few hundredths of a millimetre on both flanks, out of reach for a 3D mesh of the
 width on a shared 2-core machine; per unit face width the LSTE of the slab and of the 20 mm gears
 differ (plane stress vs. nearly plane strain, about 1 / (1 - nu^2) = 1.10 on the tooth
 compliance), which is why both sides use the slab. The flanks are unmodified (tip relief 0 on
-both sides: the relief's 2.5 um would leave a LSTE p-p of ~0.25 um, below what a penalty contact
+both sides: the relief's 3.5 um would leave a LSTE p-p of ~0.29 um, below what a penalty contact
 check can resolve to 5 %).
 
 Positions: phases (i + 0.5) / n over one base pitch (pair (0, 0) at s = phase p_b); pairs off
