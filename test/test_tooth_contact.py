@@ -5,7 +5,7 @@ import itertools
 import math
 from pathlib import Path
 
-from gear_twin.fe.static import mesh_stiffness_curve
+from gear_twin.fe.static import hertz_compliance, mesh_stiffness_curve
 from gear_twin.model import profile as prof
 from gear_twin.model import tooth_contact as tc
 from gear_twin.model.geometry import pair_geometry
@@ -298,7 +298,7 @@ def test_line_contact_is_webers_flattening_of_both_teeth(paper):
     # load-independent linearisation 4 (1 - nu^2) / (pi E b) the model had before.
     c1 = lc.compliance(geom.pitch_point, w_rated)
     assert lc.compliance(geom.pitch_point, 0.5 * w_rated) > 1.05 * c1
-    assert 3.0 < c1 / tc.hertz_compliance(paper.material, b) < 4.0
+    assert 3.0 < c1 / hertz_compliance(paper.material, b) < 4.0
     assert lc.approach(1e-3, 0.0) == 0.0
     with pytest.raises(ValueError, match='LineContact.poisson_ratio'):
         replace(lc, poisson_ratio=0.5)

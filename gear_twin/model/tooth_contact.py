@@ -83,12 +83,6 @@ CONTACT_TOLERANCE = 1e-10           # relative convergence of the nonlinear cont
 CONTACT_LOAD_FLOOR = 0.05
 
 
-def hertz_compliance(material, face_width):
-    """Linearised Hertzian compliance of one pair 4 (1 - nu^2) / (pi E b) (m/N), for reference."""
-    e, nu = material.youngs_modulus, material.poisson_ratio
-    return 4.0 * (1.0 - nu ** 2) / (math.pi * e * face_width)
-
-
 # ---------------------------------------------------------------------------------------------
 # Line contact of the two flanks (load dependent)
 
