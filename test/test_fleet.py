@@ -149,8 +149,8 @@ def test_bag_hash_is_the_sha256sum_of_the_files(tmp_path, gearset):
 
 
 def test_band_times_and_gaps_against_closed_forms(tmp_path, gearset):
-    """Linear ramp 2500 -> 3600 rpm through mesh mode x2; a 0.8 s hole in torque; a NaN."""
-    seconds, rpm = 4.0, (2500.0, 3600.0)
+    """Linear ramp 2200 -> 3300 rpm through mesh mode x2; a 0.8 s hole in torque; a NaN."""
+    seconds, rpm = 4.0, (2200.0, 3300.0)      # the x2 band (2237-2734 rpm) inside
     stamps, torque, speed = drive(gearset, seconds, rpm=rpm)
     torque[100] = np.nan
     keep = np.ones(stamps.size, bool)
