@@ -5,9 +5,14 @@ The check is made on a *slab* of the paper's gear pair: the same teeth, blanks a
 thin face width t (``--thickness``, default 3 mm = 1 module, free faces) and the rated load per
 unit face width (torque T t / b). Both sides solve that same 3D body:
 
-- gear_twin: its own FE basis of the slab (``build_basis``, preset ``--preset``: tooth and body
-  compliance from its FE unit loads, cross compliance between pairs) and its closed-form Hertz
-  compliance, the LTCA of ``tooth_contact`` (pair_state + solve_contact) at each phase;
+- gear_twin: its own FE basis of the slab (``build_basis``, preset ``--preset``, default
+  ``paper``: tooth and body compliance from its FE unit loads, cross compliance between pairs)
+  and its load-dependent line contact of the flanks (``tooth_contact.LineContact``, Weber's
+  flattening to the tooth centre lines), the nonlinear LTCA of ``tooth_contact`` (pair_state +
+  solve_loaded) at each phase. The contact term is taken in plane stress on the slab
+  (``--contact``): the CalculiX slab is one layer of wedges, quadratic through the thickness,
+  so its through-thickness strain is uniform and the free faces make it a plane-stress model
+  (the 20 mm gears of the twin use plane strain);
 - CalculiX: ``gear_twin.fe.contact_slab``, an independent transverse mesh with gmsh, refined to
   ``--contact-size`` at every contact point and ``--flank-size`` on the flanks in mesh, extruded
   into one layer of 15-node wedges; *CONTACT PAIR surface to surface (frictionless, linear
@@ -20,7 +25,7 @@ few hundredths of a millimetre on both flanks, out of reach for a 3D mesh of the
 width on a shared 2-core machine; per unit face width the LSTE of the slab and of the 20 mm gears
 differ (plane stress vs. nearly plane strain, about 1 / (1 - nu^2) = 1.10 on the tooth
 compliance), which is why both sides use the slab. The flanks are unmodified (tip relief 0 on
-both sides: the relief's 2.5 um would leave a LSTE p-p of ~0.25 um, below what a penalty contact
+both sides: the relief's 3.5 um would leave a LSTE p-p of ~0.29 um, below what a penalty contact
 check can resolve to 5 %).
 
 Positions: phases (i + 0.5) / n over one base pitch (pair (0, 0) at s = phase p_b); pairs off
@@ -121,7 +126,7 @@ def ccx_position(exe, work, tag, gs, geom, s, sizes, torque, args, spring, reuse
 def twin_position(gs, comp, geom, phase, load):
     """gear_twin's LSTE (m) and pair loads {s: N} at a phase."""
     st = tc.pair_state(gs, comp, geom, np.array([phase]), [0])
-    d, f = tc.solve_contact(st.compliance, st.separation[0], load)
+    d, f, _ = tc.solve_loaded(st.compliance, st.separation[0], load, comp.contact, st.position)
     return float(d[0]), {float(sp): float(fj) for sp, fj in zip(st.position[0], f[0])}
 
 
@@ -136,7 +141,7 @@ def main(argv=None):
     """Run the benchmark and print the result line last."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     ap.add_argument('--config', default=str(config_path('paper_gearset.yaml')))
-    ap.add_argument('--preset', default='medium', choices=('coarse', 'medium', 'paper'),
+    ap.add_argument('--preset', default='paper', choices=('coarse', 'medium', 'paper'),
                     help="gear_twin's FE basis of the slab")
     ap.add_argument('--positions', type=int, default=5)
     ap.add_argument('--thickness', type=float, default=3.0e-3, help='slab face width (m)')
@@ -149,6 +154,8 @@ def main(argv=None):
                     help='initial overlap (m) of the flanks along the line of action')
     ap.add_argument('--refine-positions', default='',
                     help='comma-separated position indices to repeat with the sizes halved')
+    ap.add_argument('--contact', default='plane-stress', choices=('plane-stress', 'plane-strain'),
+                    help="state of gear_twin's line-contact term on the slab (see the docstring)")
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--workdir', default=None)
     ap.add_argument('--reuse', action='store_true',
@@ -168,10 +175,13 @@ def main(argv=None):
     t0 = time.perf_counter()
     basis, _ = build_basis(gs, args.preset, 2, n_modes=2, config_path=args.config)
     comp = tc.fe_compliance(basis, gs)
+    comp = replace(comp, contact=replace(comp.contact,
+                                         plane_strain=args.contact == 'plane-strain'))
     print(f'slab t = {args.thickness * 1e3:.2f} mm: gear_twin basis ({args.preset}) in'
           f' {time.perf_counter() - t0:.1f} s; workdir {work}', flush=True)
     torque = gearset.rating.torque * args.thickness / gearset.pinion.face_width
-    k_mesh = 1.0 / float(np.mean(comp.own(np.linspace(0.0, geom.path_of_contact, 21))))
+    k_mesh = 1.0 / float(np.mean(comp.own(np.linspace(0.0, geom.path_of_contact, 21),
+                                          torque / rb1)))
     spring = SPRING_FRACTION * k_mesh * rb1 ** 2
     sizes = cs.SlabSizes(contact=args.contact_size, flank=args.flank_size)
     pb = geom.base_pitch
@@ -214,8 +224,9 @@ def main(argv=None):
     a, b = np.array(a), np.array(b)
     pp_a, pp_b = float(np.ptp(a)), float(np.ptp(b))
     diff = float(np.max(np.abs((a - a.mean()) - (b - b.mean()))) / pp_b * 100.0)
-    print(f'mean LSTE: twin {a.mean() * 1e6:.4f} um, ccx {b.mean() * 1e6:.4f} um (offset removed'
-          ' in lste_diff_pct: constant local contact compliance of the two models)')
+    print(f'mean LSTE: twin {a.mean() * 1e6:.4f} um, ccx {b.mean() * 1e6:.4f} um'
+          f' ({(a.mean() / b.mean() - 1.0) * 100:+.2f} %; lste_diff_pct compares the shapes,'
+          ' the mean removed)')
     print(f'load sharing: max |share ccx - share twin| = {share_err * 100:.2f} % of the load')
     print(f'penalty penetration (Hertz p0 / K): {min(pen) * 1e9:.2f} .. {max(pen) * 1e9:.2f} nm'
           f' ({(max(pen) - min(pen)) / pp_b * 100:.2f} % of the ccx LSTE p-p)')

@@ -1,10 +1,11 @@
 """Loaded tooth contact: corner gap, relief, ISO 1328, contact solve, LTCA vs FE, PairTable."""
 
 from dataclasses import replace
+import itertools
 import math
 from pathlib import Path
 
-from gear_twin.fe.static import mesh_stiffness_curve
+from gear_twin.fe.static import hertz_compliance, mesh_stiffness_curve
 from gear_twin.model import profile as prof
 from gear_twin.model import tooth_contact as tc
 from gear_twin.model.geometry import pair_geometry
@@ -229,6 +230,156 @@ def test_solve_contact_equals_quadratic_programme(paper, basis):
     assert np.allclose(f.sum(axis=1), w, rtol=1e-12)
 
 
+# -- the load-dependent line contact of the flanks -------------------------------------------
+
+def _weber_by_quadrature(e, nu, b, force, r_eq, h, plane_strain=True):
+    """
+    Flattening (m) of a half-plane between surface and depth h under the Hertz pressure.
+
+    Second route: the stresses on the load axis from Flamant's line-load solution integrated
+    over p(x) = p0 sqrt(1 - x^2 / a^2) (a from the Hertz theory of two cylinders), then the
+    strain eps_z (plane strain, or plane stress sigma_y = 0) integrated over the depth, both by
+    scipy quad.
+    """
+    from scipy.integrate import quad
+    e_star = e / (2.0 * (1.0 - nu ** 2)) if plane_strain else 0.5 * e
+    q = force / b
+    a = math.sqrt(4.0 * q * r_eq / (math.pi * e_star))
+    p0 = 2.0 * q / (math.pi * a)
+
+    def stresses(z):
+        # Flamant: a line load P at x' gives on the axis sigma_z = -2 P z^3 / (pi rho^4),
+        # sigma_x = -2 P x'^2 z / (pi rho^4), rho^2 = x'^2 + z^2 (Johnson eq. 2.15); over the
+        # pressure with x' = a sin(t) (smooth integrand).
+        if z == 0.0:
+            return -p0, -p0
+
+        def kernel(t, which):
+            xp = a * math.sin(t)
+            load = p0 * a * math.cos(t) ** 2
+            rho4 = (xp * xp + z * z) ** 2
+            return -2.0 * load * (z ** 3 if which == 'z' else xp * xp * z) / (math.pi * rho4)
+        opts = {'limit': 400, 'epsabs': 0.0, 'epsrel': 1e-13}
+        half = 0.5 * math.pi
+        sz = 2.0 * quad(kernel, 0.0, half, args=('z',), **opts)[0]
+        sx = 2.0 * quad(kernel, 0.0, half, args=('x',), **opts)[0]
+        return sz, sx
+
+    def eps_z(z):
+        sz, sx = stresses(z)
+        sy = nu * (sz + sx) if plane_strain else 0.0
+        return (sz - nu * (sx + sy)) / e
+
+    return -quad(eps_z, 0.0, h, points=[a, 3 * a, 10 * a], limit=400, epsabs=0.0,
+                 epsrel=1e-12)[0]
+
+
+def test_line_contact_is_webers_flattening_of_both_teeth(paper):
+    geom = pair_geometry(paper)
+    lc = tc.LineContact.of(paper, geom)
+    e, nu, b = paper.material.youngs_modulus, paper.material.poisson_ratio, 0.02
+    w_rated = tc.rated_normal_force(paper, geom)
+    for s in (0.0, 0.37 * geom.path_of_contact, geom.path_of_contact):
+        l1, l2 = tc.roll_lengths(geom, s)
+        r_eq = l1 * l2 / (l1 + l2)
+        h1 = tc.centreline_depth(geom.pinion, l1)
+        h2 = tc.centreline_depth(geom.wheel, l2)
+        for force in (0.1 * w_rated, w_rated, 2.0 * w_rated):
+            ref = sum(_weber_by_quadrature(e, nu, b, force, r_eq, h) for h in (h1, h2))
+            assert float(lc.approach(s, force)) == pytest.approx(ref, rel=1e-7)
+            # Tangent against a central difference of the approach.
+            dfd = (lc.approach(s, force * 1.0001) - lc.approach(s, force * 0.9999)) \
+                / (2e-4 * force)
+            assert float(lc.tangent(s, force)) == pytest.approx(float(dfd), rel=1e-6)
+        ref = sum(_weber_by_quadrature(e, nu, b, w_rated, r_eq, h, False) for h in (h1, h2))
+        thin = replace(lc, plane_strain=False)
+        assert float(thin.approach(s, w_rated)) == pytest.approx(ref, rel=1e-7)
+    # Log-nonlinear: softer per newton at lower load; the rated-load secant is 3-4 x the
+    # load-independent linearisation 4 (1 - nu^2) / (pi E b) the model had before.
+    c1 = lc.compliance(geom.pitch_point, w_rated)
+    assert lc.compliance(geom.pitch_point, 0.5 * w_rated) > 1.05 * c1
+    assert 3.0 < c1 / hertz_compliance(paper.material, b) < 4.0
+    assert lc.approach(1e-3, 0.0) == 0.0
+    with pytest.raises(ValueError, match='LineContact.poisson_ratio'):
+        replace(lc, poisson_ratio=0.5)
+
+
+def test_centreline_depth_is_the_fe_probe_datum(paper):
+    from gear_twin.fe.static import _centreline_depth
+    geom = pair_geometry(paper)
+    for gear, gg in ((paper.pinion, geom.pinion), (paper.wheel, geom.wheel)):
+        for radius in np.linspace(gg.base_radius * 1.02, gg.tip_radius, 5):
+            dr = 1e-7
+            radii = np.array([radius, radius - dr, radius + dr])
+            p0, p_lo, p_hi = prof.involute_flank(gear, radii)
+            t = p_hi - p_lo
+            n = np.array([t[1], -t[0]]) / np.hypot(*t)
+            n = n if np.dot(n, p0 - np.array([p0[0], 0.0])) > 0 else -n   # outward
+            ref = _centreline_depth(p0, n, (0.0, 0.0), 0.0)
+            roll = math.sqrt(radius ** 2 - gg.base_radius ** 2)
+            assert float(tc.centreline_depth(gg, roll)) == pytest.approx(ref, rel=1e-6)
+
+
+def _loaded_by_root_finding(c, r, w, lc, pos):
+    """
+    Second route for the nonlinear contact: every active set, scipy root on its equations.
+
+    Unknowns (F_A, delta): (C F)_j + w_j(F_j) + r_j = delta on A, sum F = W (scipy.optimize
+    root, hybr, residual < 1e-15 m); the set whose solution has F > 0 and no overlap of the
+    other pairs is kept.
+    """
+    from scipy.optimize import root
+    ok = np.flatnonzero(np.isfinite(r))
+    for size in range(1, ok.size + 1):
+        for sub in itertools.combinations(ok, size):
+            sub = list(sub)
+
+            def eqs(x):
+                f = np.zeros(r.size)
+                f[sub] = x[:-1] * w
+                res = (c @ f)[sub] + lc.approach(pos[sub], f[sub]) + r[sub] - x[-1] * 1e-6
+                return np.concatenate([res * 1e6, [f.sum() / w - 1.0]])
+            share = np.full(size, w / size)
+            guess = np.mean(r[sub] + np.diag(c)[sub] * share + lc.approach(pos[sub], share))
+            x0 = np.concatenate([np.full(size, 1.0 / size), [1e6 * guess]])
+            sol = root(eqs, x0, method='hybr', options={'xtol': 1e-13})
+            if np.max(np.abs(sol.fun)) > 1e-9 or np.any(sol.x[:-1] <= 0.0):
+                continue
+            f = np.zeros(r.size)
+            f[sub] = sol.x[:-1] * w
+            delta = sol.x[-1] * 1e-6
+            rest = [j for j in ok if j not in sub]
+            if np.all((c @ f)[rest] + r[rest] >= delta - 1e-13):
+                return delta, f
+    raise AssertionError('no consistent active set')
+
+
+def test_solve_loaded_equals_root_finding_per_active_set(paper, basis):
+    geom = pair_geometry(paper)
+    comp = tc.fe_compliance(basis, paper)
+    rng = np.random.default_rng(3)
+    ph = rng.uniform(0, 1, 10)
+    st = tc.pair_state(paper, comp, geom, ph, [0])
+    r = st.separation[0] + np.where(np.isfinite(st.separation[0]),
+                                    rng.uniform(-1e-6, 1e-6, (10, 4)), 0.0)
+    w = 1671.4
+    delta, f, ch = tc.solve_loaded(st.compliance, r, w, comp.contact, st.position)
+    for p in range(ph.size):
+        d_ref, f_ref = _loaded_by_root_finding(st.compliance[p], r[p], w, comp.contact,
+                                               st.position[p])
+        assert delta[p] == pytest.approx(d_ref, rel=1e-9)
+        np.testing.assert_allclose(f[p], f_ref, rtol=0, atol=1e-8 * w)
+        # The nonlinear conditions themselves, to 1e-10 of delta.
+        act = f[p] > 0.0
+        res = (st.compliance[p] @ f[p] + comp.contact.approach(st.position[p], f[p])
+               + np.where(np.isfinite(r[p]), r[p], 0.0) - delta[p])
+        assert np.max(np.abs(res[act])) < 1e-10 * delta[p]
+        np.testing.assert_allclose(ch[p][act] * f[p][act],
+                                   comp.contact.approach(st.position[p][act], f[p][act]),
+                                   rtol=1e-12)
+    assert np.allclose(f.sum(axis=1), w, rtol=1e-12)
+
+
 # -- compliance: FE unit loads vs potential energy --------------------------------------------
 
 def test_fe_and_analytic_compliance_agree(paper, basis):
@@ -236,11 +387,14 @@ def test_fe_and_analytic_compliance_agree(paper, basis):
     fe = tc.fe_compliance(basis, paper)
     an = tc.analytic_compliance(paper, geom)
     s = np.linspace(0.0, geom.path_of_contact, 9)
-    ratio = an.own(s) / fe.own(s)
-    # Measured 1.10-1.11 (coarse tet10 basis; plane-stress beam): the two methods within 15 %,
-    # and the same shape along the path (ratio flat within 2 %).
+    ratio = an.bulk(s) / fe.bulk(s)
+    # Measured 1.11-1.12 (coarse tet10 basis; plane-stress beam): the two methods within 15 %,
+    # and the same shape along the path (ratio flat within 2 %); with the shared contact term
+    # at the rated load the pair compliances 1.09-1.10.
     assert np.all((ratio > 0.95) & (ratio < 1.15)), ratio
     assert np.ptp(ratio) < 0.02 * ratio.mean(), ratio
+    own = an.own(s, 1671.4) / fe.own(s, 1671.4)
+    assert np.all((own > 1.0) & (own < ratio)), own
     # Blank twist (closed form) against the FE cross compliance: same order, FE larger (the
     # fixed bore and the tooth-root region of the rim, not only the disc).
     assert 0.5 < an.cross[0] / tc.series_compliance(fe) < 1.0
@@ -255,9 +409,17 @@ def test_unmodified_ltca_stiffness_equals_fe_mesh_stiffness_curve(plain, basis):
     geom = pair_geometry(plain)
     w = tc.rated_normal_force(plain, geom)
     res = tc.ltca(plain, basis, loads=[w], n_phase=400)
-    fe = mesh_stiffness_curve(basis.s_grid, basis.compliance, basis.cross_compliance,
-                              geom.base_pitch, geom.path_of_contact,
-                              tc.hertz_compliance(plain.material, 0.02), n_phase=400)
+    # The same contact compliance on both routes: the FE curve (linear, two pairs on the
+    # theoretical path) gets the flank contact's secant at the load each position carries in
+    # the LTCA (slot 1 on the first base pitch, slot 2 beyond it).
+    comp = tc.fe_compliance(basis, plain, geom)
+    s_g = basis.s_grid
+    first = s_g < geom.base_pitch
+    load = np.where(first, np.interp(s_g / geom.base_pitch, res.phase, res.forces[0, :, 1]),
+                    np.interp(s_g / geom.base_pitch - 1.0, res.phase, res.forces[0, :, 2]))
+    contact = comp.contact.compliance(s_g, load)
+    fe = mesh_stiffness_curve(s_g, basis.compliance, basis.cross_compliance,
+                              geom.base_pitch, geom.path_of_contact, contact, n_phase=400)
     k = res.stiffness_secant[0]
     assert k.mean() == pytest.approx(fe.stiffness.mean(), rel=0.02)
     # Pointwise where the contact is that of the theoretical path (no extended contact) and
@@ -312,10 +474,22 @@ def test_pair_table_static_equals_ltca_without_coupling(paper):
     both = np.isfinite(r_t) & np.isfinite(r)
     assert both.sum() > 0.9 * np.isfinite(r_t).sum()
     assert np.max(np.abs(r_t[both] - r[both])) < 2e-9
+    # The table is the contact linearised at the design loads (the nonlinear LTCA's): the
+    # linear LTCA with that secant gives the same solution.
+    s = tc.slot_positions(geom, mids)
+    f_design = tc.design_loads(paper, geom, comp, mids, w)
     c = tc.compliance_matrix(comp, geom, mids)
+    idx = np.arange(4)
+    c[:, idx, idx] += comp.contact.compliance(s, np.maximum(f_design,
+                                                            tc.CONTACT_LOAD_FLOOR * w))
     d_l, f_l = tc.solve_contact(c, r_t, w)
     np.testing.assert_allclose(d_t, d_l, rtol=1e-9)
     np.testing.assert_allclose(f_t, f_l, atol=1e-6 * w)
+    # ... and the nonlinear LTCA itself, up to the table's separation chords (2 nm).
+    d_n, f_n, _ = tc.solve_loaded(tc.compliance_matrix(comp, geom, mids), r, w, comp.contact,
+                                  s)
+    assert np.max(np.abs(d_t - d_n)) < 3e-9
+    assert np.max(np.abs(f_t - f_n)) < 2e-3 * w
     # The kernel's own helper gives the same deflection.
     np.testing.assert_allclose([tab.static_deflection(w, p) for p in mids], d_t, rtol=1e-12)
 
@@ -347,7 +521,8 @@ def test_pair_table_layout_and_deviation_cycles(paper):
     assert np.all(tab.phase[fin] > 0.5)
     s0 = tab.position[0, fin, 0]
     np.testing.assert_allclose(tab.separation[0, 0, fin, 0],
-                               tc.corner_gap(geom, s0) + 2.5e-6, rtol=1e-12)
+                               tc.corner_gap(geom, s0)
+                               + paper.wheel.profile_modification.tip_relief, rtol=1e-12)
     np.testing.assert_allclose(tab.position[1, :, 0], tab.phase * geom.base_pitch)
     gs = replace(paper, wheel=replace(paper.wheel, quality=replace(
         paper.wheel.quality, pattern='worst')))
@@ -445,7 +620,7 @@ def test_adaptive_cells_hold_the_lste_and_load_sharing_of_the_fine_table(paper, 
         a, b = tab.phase[p], tab.cell_end[p]
         x = np.linspace(a, b, 41)
         s = tc.slot_positions(geom, x)
-        k_exact = 1.0 / (comp.own(s) - c_s)
+        k_exact = tc.table_stiffness(comp, s, tc.design_loads(paper, geom, comp, x, w), w, c_s)
         r_exact = tc.separations(paper, geom, x, [0], max_gap=np.inf)[0]
         for j in range(tab.n_slots):
             if not np.isfinite(tab.separation[0, j, p, 0]):
