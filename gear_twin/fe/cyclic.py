@@ -304,7 +304,7 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
     skipped = []
     n_pair = int(math.ceil(n_modes / 2))
     last = n_modes
-    with eigen.mkl_threads(threads):
+    with eigen.mkl_threads(threads), eigen.single_threaded_openblas():
         try:
             for k in ops.harmonics():
                 real = ops.is_real(k)

@@ -247,12 +247,15 @@ def orthogonality_residuals(k, m, phi, omega2, floor=None):
     return r_m, r_k, r_e
 
 
-class _single_threaded_openblas:
+class single_threaded_openblas:
     """
     Limit OpenBLAS to one thread while ARPACK iterates (no-op without threadpoolctl).
 
     ARPACK's reorthogonalisation is BLAS-2 on tall, thin blocks (memory bound): on 2 shared
     cores OpenBLAS threads only spin against the PARDISO (MKL) solves, measured 4x slower.
+    The same holds for the block Lanczos of the cyclic harmonics: its small eigh and
+    Gram-Schmidt products took 8x longer with 2 OpenBLAS threads at load 7 (6.1 s against
+    0.73 s for 10 modes of a 6.5k-dof harmonic).
     """
 
     def __enter__(self):
@@ -402,7 +405,7 @@ def modes(k, m, n_modes, solver='pardiso', shift=0.0, tol=1e-10, progress=None, 
                                 dtype=np.float64)
         ncv = min(ndof - 1, max(2 * n_modes + 1, n_modes + 20))
         v0 = np.random.default_rng(12345).standard_normal(ndof)
-        with _single_threaded_openblas():
+        with single_threaded_openblas():
             w, phi = sla.eigsh(k, k=n_modes, M=m, sigma=shift, which='LM', OPinv=op, tol=tol,
                                ncv=ncv, v0=v0)
     else:
