@@ -304,6 +304,7 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
     skipped = []
     n_pair = int(math.ceil(n_modes / 2))
     last = n_modes
+    prev = None
     with eigen.mkl_threads(threads), eigen.single_threaded_openblas():
         try:
             for k in ops.harmonics():
@@ -318,9 +319,14 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
                 # added), each converged to 1e-12, and the first one above the cut to 1e-8
                 # (none below it: the harmonic's eigen solve is skipped)
                 # block size: a little more than the previous harmonic kept (speed only)
+                # start: the previous harmonic's converged Ritz vectors (the shapes change
+                # little from k to k + 1; speed only)
+                out = {}
                 w2, phi = eigen.block_krylov_modes(
                     kk, mm, want, fac.solve, tol=1e-12, block=min(max(last + 2, 4), 12),
-                    cut=cut * (1.0 + PROBE_MARGIN) if np.isfinite(cut) else None)
+                    cut=cut * (1.0 + PROBE_MARGIN) if np.isfinite(cut) else None,
+                    start=None if prev is None else (prev.real if real else prev), out=out)
+                prev = out.get('ritz')
                 last = w2.size
                 if w2.size == 0:
                     skipped.append(k)

@@ -289,7 +289,8 @@ def _m_orthonormalise(x, m, mx=None):
 
 
 def block_krylov_modes(k, m, n_modes, solve, tol=1e-12, block=None, max_blocks=40,
-                       seed=12345, cut=None, cut_tol=1e-8):
+                       seed=12345, cut=None, cut_tol=1e-8, far=2.0, far_tol=1e-4, start=None,
+                       out=None):
     """
     Lowest modes of (K - w^2 M) phi = 0 by block shift-invert Lanczos with Rayleigh-Ritz.
 
@@ -306,22 +307,32 @@ def block_krylov_modes(k, m, n_modes, solve, tol=1e-12, block=None, max_blocks=4
 
     cut (rad^2/s^2, optional): only the modes with w^2 <= cut are wanted (at most n_modes);
     the iteration then stops once those Ritz values have converged to tol and the next one
-    (the first above the cut, which bounds what is left out) to cut_tol. Returns (w^2 (j,),
-    phi (n, j)), phi M-orthonormal, j = n_modes (fewer, possibly 0, with a cut).
+    (the first above the cut, which bounds what is left out) to cut_tol, or to far_tol when
+    its value is above far x cut (it only has to show that nothing lies below the cut: the
+    Ritz values of K^-1 M approach 1 / w^2 from below, so w^2 only falls as the iteration goes
+    on, and a value twice the cut that changes by 1e-4 per step is not about to halve).
+    start (n, j), optional: the first j start vectors (e.g. the lowest modes of the previous
+    harmonic, same dofs), the rest of the block random. out (dict, optional): gets 'ritz', the
+    converged Ritz vectors including the probe one (a start for the next harmonic). Returns
+    (w^2 (j,), phi (n, j)), phi M-orthonormal, j = n_modes (fewer, possibly 0, with a cut).
     """
     n = k.shape[0]
     b = int(block or min(max(n_modes, 8), 24))
     rng = np.random.default_rng(seed)
     cplx = np.iscomplexobj(k.data) or np.iscomplexobj(m.data)
-    start = rng.standard_normal((n, b))
+    rand = rng.standard_normal((n, b))
     if cplx:
-        start = start + 1j * rng.standard_normal((n, b))
-    x = solve(m @ start)
+        rand = rand + 1j * rng.standard_normal((n, b))
+    if start is not None and np.asarray(start).size:
+        given = np.asarray(start).reshape(n, -1)[:, :b]
+        rand[:, :given.shape[1]] = given * (np.linalg.norm(rand[:, 0])
+                                            / np.linalg.norm(given, axis=0))
+    x = solve(m @ rand)
     basis = np.empty((n, 0), dtype=complex if cplx else float)
     mbasis = basis.copy()
     t = np.zeros((0, 0), dtype=basis.dtype)
     old = None
-    first = n_modes + b if cut is None else 2 * b
+    first = n_modes + b if cut is None else b
     for _ in range(max_blocks):
         for _pass in range(2):
             if basis.shape[1]:
@@ -348,9 +359,12 @@ def block_krylov_modes(k, m, n_modes, solve, tol=1e-12, block=None, max_blocks=4
             else:
                 below = int(np.sum(1.0 / theta[:n_modes] <= cut))
                 n_want, n_conv = below, min(n_modes, below + 1)
-                tols = np.where(np.arange(n_conv) < below, tol, cut_tol)
+                probe = np.where(1.0 / theta[:n_conv] > far * cut, far_tol, cut_tol)
+                tols = np.where(np.arange(n_conv) < below, tol, probe)
             if n_conv + b // 2 <= d and old is not None and old.size >= n_conv and np.all(
                     np.abs(theta[:n_conv] - old[:n_conv]) <= tols * np.abs(theta[:n_conv])):
+                if out is not None:
+                    out['ritz'] = basis @ y[:, :max(n_conv, 1)]
                 if n_want == 0:
                     return np.zeros(0), np.zeros((n, 0), dtype=basis.dtype)
                 y = y[:, :n_conv + b // 2]
