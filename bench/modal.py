@@ -9,6 +9,8 @@ Benchmark: the FE precompute of the paper-scale gear pair, cyclic symmetry again
    MODEL``, ``*SELECT CYCLIC SYMMETRY MODES`` over k = 0 .. z/2; ccx installed with apt-get if
    absent): ``ccx_seconds`` (both sectors), ``ratio_vs_ccx`` = seconds / ccx_seconds,
    ``max_freq_diff_pct`` = the largest difference of the kept frequencies (same mesh).
+   ``--ccx-timeout`` (default 900 s for both sectors; CalculiX took 712 s for the pinion
+   sector alone at load 9) stops it: ccx keys nan, the rest of the bench still runs.
 3. The full-ring path (``precompute.build_basis``, one solve of both whole gears):
    ``--full pair`` (default) the full-pair mesh of ``mesh.mesh_gear_pair`` (fine elements only on
    the teeth in mesh, so its frequencies differ from the cyclic model's by discretisation),
@@ -19,7 +21,7 @@ Benchmark: the FE precompute of the paper-scale gear pair, cyclic symmetry again
 
 Usage: .venv/bin/python bench/modal.py [--preset paper] [--order 2] [--modes N]
                                        [--solver auto|pardiso|scipy] [--full pair|ring|none]
-                                       [--workdir DIR] [--no-ccx]
+                                       [--workdir DIR] [--no-ccx] [--ccx-timeout S]
 Last line: ``modal: nodes=<n> dofs=<d> modes=<k> seconds=<s> peak_rss_mb=<m> f1_hz=<f>
 ccx_seconds=<c> ratio_vs_ccx=<s/c> max_freq_diff_pct=<p> full_seconds=<s> cyclic_speedup=<x>
 full_freq_diff_pct=<p>`` (nodes and dofs of the full rings the cyclic model stands for).
@@ -85,8 +87,15 @@ def ccx_safe_fields(inp):
     return changed
 
 
-def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2):
-    """Run ccx's cyclic-symmetry modal analysis of each gear's sector; return ({g: {k: Hz}}, s)."""
+def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2,
+                   timeout=None):
+    """
+    Run ccx's cyclic-symmetry modal analysis of each gear's sector; return ({g: {k: Hz}}, s).
+
+    timeout: seconds for all sectors together (None: no limit). Returns (None, seconds) when
+    ccx fails or the time is up (the run is stopped; the reason is printed), so that the bench
+    still prints its last line.
+    """
     out, seconds = {}, 0.0
     env = {'OMP_NUM_THREADS': str(threads), 'CCX_NPROC_EQUATION_SOLVER': str(threads),
            'PATH': '/usr/bin:/bin'}
@@ -96,16 +105,43 @@ def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2):
         inp = cyclic.write_ccx_cyclic_inp(sec, Path(workdir) / f'{stem}.inp', material,
                                           cyclic.ccx_modes_needed(nd) if len(nd) else 2)
         ccx_safe_fields(inp)
+        left = None if timeout is None else max(timeout - seconds, 1.0)
         t0 = time.perf_counter()
-        res = subprocess.run([exe, '-i', stem], cwd=workdir, capture_output=True, text=True,
-                             env=env)
+        try:
+            res = subprocess.run([exe, '-i', stem], cwd=workdir, capture_output=True,
+                                 text=True, env=env, timeout=left)
+        except subprocess.TimeoutExpired:
+            seconds += time.perf_counter() - t0
+            print(f'CalculiX cyclic on {inp} stopped at the --ccx-timeout of {timeout:g} s'
+                  f' ({seconds:.0f} s in ccx): no CalculiX comparison', flush=True)
+            return None, seconds
         seconds += time.perf_counter() - t0
         dat = Path(workdir) / f'{stem}.dat'
         if res.returncode != 0 or not dat.exists():
-            raise SystemExit(f'ccx failed on {inp} (exit {res.returncode}): {res.stdout[-1500:]}')
+            print(f'ccx failed on {inp} (exit {res.returncode}): {res.stdout[-1500:]}',
+                  flush=True)
+            return None, seconds
         out[name] = cyclic.read_ccx_cyclic_frequencies(dat)
         print(f'CalculiX cyclic {exe} on {inp}: {time.perf_counter() - t0:.1f} s', flush=True)
     return out, seconds
+
+
+def ccx_comparison(per_k, sectors, basis, nd, n_modes):
+    """Print the kept frequencies beside CalculiX's; return the largest difference (%)."""
+    f = basis.frequencies
+    rows = []
+    for name in ('pinion', 'wheel'):
+        fk, kk = cyclic.ring_frequencies(per_k[name], sectors[name].teeth, n_modes)
+        rows.extend((float(a), name, int(b)) for a, b in zip(fk, kk))
+    rows.sort()
+    f_ccx = np.array([r[0] for r in rows[:n_modes]])
+    rel = 100.0 * (f - f_ccx) / f_ccx
+    print(' mode  gear    k   gear_twin cyclic (Hz)   CalculiX cyclic (Hz)   diff (%)   ccx k')
+    names = ('pinion', 'wheel')
+    for i in range(n_modes):
+        print(f'{i + 1:5d}  {names[basis.mode_gear[i]]:6s} {nd[i]:3d} {f[i]:22.3f}'
+              f' {f_ccx[i]:22.3f} {rel[i]:+10.4f} {rows[i][2]:7d}')
+    return float(np.max(np.abs(rel)))
 
 
 def main(argv=None):
@@ -122,6 +158,9 @@ def main(argv=None):
                          ' or none')
     ap.add_argument('--workdir', default=None)
     ap.add_argument('--no-ccx', action='store_true', help='skip CalculiX (no comparison)')
+    ap.add_argument('--ccx-timeout', type=float, default=900.0,
+                    help='seconds for the CalculiX runs of both sectors (0: no limit);'
+                         ' stopped runs give ccx_seconds=nan')
     args = ap.parse_args(argv)
     gearset = load_gearset(args.config)
     n_modes = gearset.model.n_modes if args.modes is None else args.modes
@@ -152,22 +191,13 @@ def main(argv=None):
         sectors = {n: parts[n][0] for n in parts}
         kept = {n: [nd[i] for i in range(n_modes) if basis.mode_gear[i] == g]
                 for g, n in enumerate(('pinion', 'wheel'))}
-        per_k, ccx_s = run_ccx_cyclic(exe, sectors, gearset.material, kept, work)
-        rows = []
-        for name in ('pinion', 'wheel'):
-            fk, kk = cyclic.ring_frequencies(per_k[name], sectors[name].teeth, n_modes)
-            rows.extend((float(a), name, int(b)) for a, b in zip(fk, kk))
-        rows.sort()
-        f_ccx = np.array([r[0] for r in rows[:n_modes]])
-        rel = 100.0 * (f - f_ccx) / f_ccx
-        diff = float(np.max(np.abs(rel)))
-        print(' mode  gear    k   gear_twin cyclic (Hz)   CalculiX cyclic (Hz)   diff (%)   ccx k')
-        names = ('pinion', 'wheel')
-        for i in range(n_modes):
-            print(f'{i + 1:5d}  {names[basis.mode_gear[i]]:6s} {nd[i]:3d} {f[i]:22.3f}'
-                  f' {f_ccx[i]:22.3f} {rel[i]:+10.4f} {rows[i][2]:7d}')
+        per_k, ccx_run = run_ccx_cyclic(exe, sectors, gearset.material, kept, work,
+                                        timeout=args.ccx_timeout or None)
+        if per_k is not None:
+            ccx_s, diff = ccx_run, ccx_comparison(per_k, sectors, basis, nd, n_modes)
 
     full_s, full_diff = float('nan'), float('nan')
+
     if args.full != 'none':
         mesh = None
         if args.full == 'ring':
