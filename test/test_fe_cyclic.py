@@ -165,11 +165,14 @@ def test_expanded_modes_solve_the_full_ring(solved):
     gearset = solved['gearset']
     mat = assembly.Elasticity.from_material(gearset.material)
     cb = solved['cyclic']
-    sec, res, ring, rmap = solved['parts']['pinion']
+    # the wheel: the gear with kept modes (the 8 lowest of this pair are all the wheel's)
+    sec, res, ring, rmap = solved['parts']['wheel']
+    assert res.modes.omega2.size > 0
     k = assembly.stiffness_matrix(ring.nodes, ring.elements, mat)
     m = assembly.mass_matrix(ring.nodes, ring.elements, mat)
-    free = assembly.free_dofs(ring.n_nodes, ring.node_sets['pinion_bore'])
+    free = assembly.free_dofs(ring.n_nodes, ring.node_sets['wheel_bore'])
     verts = np.unique(ring.surface_triangles)
+    v0 = int(np.sum(cb.surface_vertex_gear == 0))           # the pinion's vertices come first
     for i in range(res.modes.omega2.size):
         phi = cyclic.expand_mode(res, i, rmap).ravel()
         assert np.all(phi[np.setdiff1d(np.arange(phi.size), free)] == 0.0)
@@ -178,12 +181,12 @@ def test_expanded_modes_solve_the_full_ring(solved):
         w2 = res.modes.omega2[i]
         assert np.linalg.norm((kp - w2 * mp)[free]) <= 1e-6 * np.linalg.norm(kp[free])
         # and the stored surface shapes are this expansion
-        j = [n for n in range(cb.n_modes) if cb.mode_gear[n] == 0
+        j = [n for n in range(cb.n_modes) if cb.mode_gear[n] == 1
              and abs(cb.frequencies[n] - res.modes.frequencies_hz[i]) < 1e-9
              * cb.frequencies[n]]
         if j:
-            got = [np.abs(cb.surface_mode_shapes[n, :verts.size] - phi.reshape(-1, 3)[verts])
-                   .max() for n in j]
+            got = [np.abs(cb.surface_mode_shapes[n, v0:v0 + verts.size]
+                          - phi.reshape(-1, 3)[verts]).max() for n in j]
             assert min(got) <= 1e-6 * np.abs(phi).max()
 
 
@@ -229,8 +232,9 @@ def test_calculix_cyclic_symmetry_of_the_same_sector(solved):
     if shutil.which('ccx') is None:
         pytest.skip('CalculiX (ccx) not installed: apt-get install calculix-ccx')
     gearset = solved['gearset']
-    sec, res, ring, rmap = solved['parts']['pinion']
+    sec, res, ring, rmap = solved['parts']['wheel']      # the gear with kept modes
     n = res.modes.omega2.size
+    assert n > 0
     work = solved['tmp'] / 'ccx'
     work.mkdir()
     cyclic.write_ccx_cyclic_inp(sec, work / 'sector.inp', gearset.material,
@@ -257,14 +261,17 @@ def test_cyclic_basis_carries_what_the_viewer_reads(solved):
 def test_skipped_harmonics_have_no_mode_below_the_cut(solved):
     # Sylvester's law of inertia as the independent check of the pruning: the number of
     # negative pivots of the LDL^H factorisation of K_k - cut M_k is the number of eigenvalues
-    # of harmonic k below the cut (the highest kept frequency of the gear)
+    # of harmonic k below the cut (the highest kept frequency of the gear; for a gear that keeps
+    # none, solved after the other one, the pair's highest kept frequency)
     from gear_twin.fe import eigen
     if not eigen.pardiso_available():
         pytest.skip('MKL PARDISO (the indefinite Hermitian factorisation) not available')
+    pair_cut = float((2.0 * np.pi * solved['cyclic'].frequencies[-1]) ** 2)
     for name in ('pinion', 'wheel'):
         sec, res, ring, rmap = solved['parts'][name]
         hm = cyclic.HarmonicMatrices(res.operators)
-        cut = float(res.modes.omega2[-1]) * (1.0 + 1e-6)
+        top = float(res.modes.omega2[-1]) if res.modes.omega2.size else pair_cut
+        cut = top * (1.0 + 1e-6)
         for k in res.operators.harmonics():
             shifted = (hm.stiffness(k) - cut * hm.mass(k)).tocsr()
             fac = eigen.factorise(shifted, 'pardiso', positive_definite=False)

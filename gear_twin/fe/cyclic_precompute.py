@@ -32,6 +32,7 @@ from gear_twin.model.params import config_hash
 import numpy as np
 
 GEARS = ('pinion', 'wheel')
+SOLVE_ORDER = ('wheel', 'pinion')
 
 
 def cyclic_blank_problem(gearset):
@@ -75,7 +76,11 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
     times = {}
     parts = {}
     threshold = np.inf
-    for g, name in enumerate(GEARS):
+    # the wheel first (the larger gear: the lower modes), so its n-th lowest cuts the pinion's
+    # harmonics sooner than the other way round (exact: a pinion mode above the wheel's n-th
+    # cannot be among the pair's n lowest)
+    for name in SOLVE_ORDER:
+        g = GEARS.index(name)
         t0 = time.perf_counter()
         sec = mesh_gear_sector(gearset, name, preset=preset, order=order, n_contact=n_contact)
         t1 = time.perf_counter()
@@ -87,8 +92,8 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         times[f'{name}_mesh'] = round(t1 - t0, 3)
         times[f'{name}_solve'] = round(t2 - t1, 3)
         times[f'{name}_stages'] = res.seconds
-        if name == 'pinion' and res.modes.omega2.size >= n_modes:
-            threshold = float(res.modes.omega2[n_modes - 1])
+        if res.modes.omega2.size >= n_modes:
+            threshold = min(threshold, float(res.modes.omega2[n_modes - 1]))
     # the lowest n_modes of the pair
     rows = [(float(w2), g, i) for g, name in enumerate(GEARS)
             for i, w2 in enumerate(parts[name][1].modes.omega2)]
