@@ -17,10 +17,14 @@ Benchmark: the FE precompute of the paper-scale gear pair, cyclic symmetry again
    ``--full ring`` the rings rebuilt from the same sectors (same FE model: the exact check, but
    every tooth fine: much larger than the pair mesh), ``--full none``. ``full_seconds``,
    ``cyclic_speedup`` = full_seconds / seconds, ``full_freq_diff_pct`` (largest difference of the
-   frequencies, cyclic vs this full ring).
+   frequencies, cyclic vs this full ring). ``--full pinion-ring`` / ``wheel-ring``: the modal
+   solve of one gear's ring of the same sectors (the exact check at the paper scale, where
+   both rings, 1.55 M dofs, do not fit: the pinion's is 0.5 M dofs), compared over that gear's
+   kept modes; ``full_seconds`` is then that solve alone.
 
 Usage: .venv/bin/python bench/modal.py [--preset paper] [--order 2] [--modes N]
-                                       [--solver auto|pardiso|scipy] [--full pair|ring|none]
+                                       [--solver auto|pardiso|scipy]
+                                       [--full pair|ring|pinion-ring|wheel-ring|none]
                                        [--workdir DIR] [--no-ccx] [--ccx-timeout S]
 Last line: ``modal: nodes=<n> dofs=<d> modes=<k> seconds=<s> peak_rss_mb=<m> f1_hz=<f>
 ccx_seconds=<c> ratio_vs_ccx=<s/c> max_freq_diff_pct=<p> full_seconds=<s> cyclic_speedup=<x>
@@ -144,6 +148,37 @@ def ccx_comparison(per_k, sectors, basis, nd, n_modes):
     return float(np.max(np.abs(rel)))
 
 
+def one_ring_check(name, parts, gearset, method):
+    """
+    Modal solve of one gear's full ring rebuilt from its sector (the same FE model as the cyclic
+    one); print it beside that gear's kept cyclic modes. Return (seconds, max diff %).
+    """
+    from gear_twin.fe import assembly, eigen
+    sec, res, ring = parts[name][0], parts[name][1], parts[name][2]
+    f_cyc = res.modes.frequencies_hz
+    n = max(int(f_cyc.size), 1)
+    t0 = time.perf_counter()
+    mat = assembly.Elasticity.from_material(gearset.material)
+    free = assembly.free_dofs(ring.n_nodes, ring.node_sets[f'{name}_bore'])
+    k = assembly.reduce_matrix(assembly.stiffness_matrix(ring.nodes, ring.elements, mat), free)
+    m = assembly.reduce_matrix(assembly.mass_matrix(ring.nodes, ring.elements, mat), free)
+    fac = eigen.factorise(k, 'pardiso', positive_definite=True)
+    full = eigen.modes(k, m, n, solver='pardiso', shift=0.0, factor=fac, method=method)
+    fac.free()
+    seconds = time.perf_counter() - t0
+    f_ring = full.frequencies_hz
+    rel = 100.0 * (f_cyc - f_ring[:f_cyc.size]) / f_ring[:f_cyc.size]
+    mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f'{name} full ring of the same sector: {ring.n_nodes} nodes, {free.size} free dofs,'
+          f' {seconds:.1f} s (assembly, factorisation, {n} modes), peak RSS of the process'
+          f' now {mb:.0f} MB', flush=True)
+    print(' mode   k   cyclic (Hz)   full ring (Hz)   diff (%)')
+    for i in range(f_cyc.size):
+        print(f'{i + 1:5d} {int(res.modes.nodal_diameter[i]):3d} {f_cyc[i]:13.3f}'
+              f' {f_ring[i]:16.3f} {rel[i]:+10.5f}')
+    return seconds, float(np.max(np.abs(rel))) if rel.size else float('nan')
+
+
 def main(argv=None):
     """Run the benchmark and print the result line last."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
@@ -153,7 +188,8 @@ def main(argv=None):
     ap.add_argument('--modes', type=int, default=None)
     ap.add_argument('--solver', default='auto', choices=('auto', 'pardiso', 'scipy'))
     ap.add_argument('--eigen', default='arpack', choices=('arpack', 'block'))
-    ap.add_argument('--full', default='pair', choices=('pair', 'ring', 'none'),
+    ap.add_argument('--full', default='pair',
+                    choices=('pair', 'ring', 'pinion-ring', 'wheel-ring', 'none'),
                     help='full-ring reference: the pair mesh, the rings of the same sectors,'
                          ' or none')
     ap.add_argument('--workdir', default=None)
@@ -198,7 +234,9 @@ def main(argv=None):
 
     full_s, full_diff = float('nan'), float('nan')
 
-    if args.full != 'none':
+    if args.full in ('pinion-ring', 'wheel-ring'):
+        full_s, full_diff = one_ring_check(args.full.split('-')[0], parts, gearset, args.eigen)
+    elif args.full != 'none':
         mesh = None
         if args.full == 'ring':
             mesh, _ = pair_ring_mesh({n: parts[n][2] for n in parts})
