@@ -26,6 +26,7 @@ Usage: .venv/bin/python bench/modal.py [--preset paper] [--order 2] [--modes N]
                                        [--solver auto|pardiso|scipy]
                                        [--full pair|ring|pinion-ring|wheel-ring|none]
                                        [--workdir DIR] [--no-ccx] [--ccx-timeout S]
+                                       [--ccx-diameters all|kept]
 Last line: ``modal: nodes=<n> dofs=<d> modes=<k> seconds=<s> peak_rss_mb=<m> f1_hz=<f>
 ccx_seconds=<c> ratio_vs_ccx=<s/c> max_freq_diff_pct=<p> full_seconds=<s> cyclic_speedup=<x>
 full_freq_diff_pct=<p>`` (nodes and dofs of the full rings the cyclic model stands for).
@@ -92,13 +93,14 @@ def ccx_safe_fields(inp):
 
 
 def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2,
-                   timeout=None):
+                   timeout=None, kept_only=False):
     """
     Run ccx's cyclic-symmetry modal analysis of each gear's sector; return ({g: {k: Hz}}, s).
 
     timeout: seconds for all sectors together (None: no limit). Returns (None, seconds) when
     ccx fails or the time is up (the run is stopped; the reason is printed), so that the bench
-    still prints its last line.
+    still prints its last line. kept_only: nodal diameters 0 .. (highest kept) + 1 instead of
+    0 .. z/2 (the kept modes are checked, not that no other diameter has a lower one).
     """
     out, seconds = {}, 0.0
     env = {'OMP_NUM_THREADS': str(threads), 'CCX_NPROC_EQUATION_SOLVER': str(threads),
@@ -106,8 +108,10 @@ def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2,
     for name, sec in sectors.items():
         nd = nodal_diameters[name]
         stem = f'{name}_sector'
+        nd_max = min(max(nd, default=0) + 1, sec.teeth // 2) if kept_only else None
         inp = cyclic.write_ccx_cyclic_inp(sec, Path(workdir) / f'{stem}.inp', material,
-                                          cyclic.ccx_modes_needed(nd) if len(nd) else 2)
+                                          cyclic.ccx_modes_needed(nd) if len(nd) else 2,
+                                          nd_max=nd_max)
         ccx_safe_fields(inp)
         left = None if timeout is None else max(timeout - seconds, 1.0)
         t0 = time.perf_counter()
@@ -197,6 +201,9 @@ def main(argv=None):
     ap.add_argument('--ccx-timeout', type=float, default=900.0,
                     help='seconds for the CalculiX runs of both sectors (0: no limit);'
                          ' stopped runs give ccx_seconds=nan')
+    ap.add_argument('--ccx-diameters', default='all', choices=('all', 'kept'),
+                    help='nodal diameters CalculiX solves: all 0 .. z/2, or 0 .. the highest'
+                         ' kept + 1')
     args = ap.parse_args(argv)
     gearset = load_gearset(args.config)
     n_modes = gearset.model.n_modes if args.modes is None else args.modes
@@ -228,7 +235,8 @@ def main(argv=None):
         kept = {n: [nd[i] for i in range(n_modes) if basis.mode_gear[i] == g]
                 for g, n in enumerate(('pinion', 'wheel'))}
         per_k, ccx_run = run_ccx_cyclic(exe, sectors, gearset.material, kept, work,
-                                        timeout=args.ccx_timeout or None)
+                                        timeout=args.ccx_timeout or None,
+                                        kept_only=args.ccx_diameters == 'kept')
         if per_k is not None:
             ccx_s, diff = ccx_run, ccx_comparison(per_k, sectors, basis, nd, n_modes)
 
