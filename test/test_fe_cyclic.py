@@ -320,3 +320,17 @@ def test_stress_unit_fields_of_both_gears_equal_the_full_ring_node_for_node(view
         assert np.all(cb.surface_vm_unit[:, 1 - g][:, own] == 0.0)   # the other gear's load
         np.testing.assert_array_equal(np.argmax(vc, axis=1), np.argmax(vf, axis=1))
     np.testing.assert_allclose(cb.frequencies, fb.frequencies, rtol=TOL)
+
+
+def test_harmonic_matrices_upper_triangle_in_the_analysed_order(solved):
+    # HarmonicMatrices.upper (what the refactorisations of the harmonics read) = scipy's triu
+    # of the harmonic's matrix, entry by entry in the same CSR order, and K_k is Hermitian
+    import scipy.sparse as sp
+    sec, res, ring, rmap = solved['parts']['wheel']
+    hm = cyclic.HarmonicMatrices(res.operators)
+    for k in (0, 1, sec.teeth // 2):
+        a = hm.stiffness(k)
+        up = sp.triu(a, format='csr')
+        up.sort_indices()
+        np.testing.assert_array_equal(hm.upper(a), up.data)
+        assert abs(a - a.conj().T).max() <= 1e-12 * abs(a).max()

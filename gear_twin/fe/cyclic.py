@@ -194,7 +194,10 @@ class HarmonicMatrices:
     ``stiffness(k)`` / ``mass(k)``: the (n_i, n_i) Hermitian CSR matrices A0 + c A1 + conj(c)
     A1^T, c = e^{i k alpha}, real for k = 0 and z/2, complex otherwise; every harmonic has the
     same pattern (no entry dropped where c cancels it), so one symbolic analysis serves all of
-    them (``eigen._PardisoFactor.refactor``).
+    them (``eigen._PardisoFactor.refactor``). The six parts are stored aligned to that pattern,
+    so a harmonic is three vector operations (no scatter), and ``upper(a)`` gives the upper
+    triangle's data in the order the analysed factorisation holds it (no triu and sort per
+    harmonic: together 0.28 s of each paper-scale harmonic at load 6).
     """
 
     def __init__(self, ops):
@@ -209,23 +212,31 @@ class HarmonicMatrices:
         rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(union.indptr))
         lin = rows * n + union.indices
         self._indptr, self._indices = union.indptr.copy(), union.indices.copy()
+        self._upper = union.indices >= rows
         self._parts = []
         for a in mats:
             a = sp.csr_matrix(a)
             a.sum_duplicates()
             a.sort_indices()
             r = np.repeat(np.arange(n, dtype=np.int64), np.diff(a.indptr))
-            self._parts.append((np.searchsorted(lin, r * n + a.indices), a.data.copy()))
+            aligned = np.zeros(union.indices.size)
+            aligned[np.searchsorted(lin, r * n + a.indices)] = a.data
+            self._parts.append(aligned)
         self.n = n
 
     def _build(self, k, first):
         z = self.ops.sector.teeth
         c = np.exp(2j * math.pi * k / z)
-        real = self.ops.is_real(k)
-        data = np.zeros(self._indices.size, dtype=float if real else complex)
-        for (pos, val), w in zip(self._parts[first:first + 3], (1.0, c, np.conj(c))):
-            data[pos] += (w.real if real else w) * val
+        a0, a1, a1t = self._parts[first:first + 3]
+        if self.ops.is_real(k):
+            data = a0 + c.real * (a1 + a1t)
+        else:
+            data = a0 + c * a1 + np.conj(c) * a1t
         return sp.csr_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
+
+    def upper(self, a):
+        """Return the upper-triangle data of a harmonic's matrix a (CSR order of its triu)."""
+        return a.data[self._upper]
 
     def stiffness(self, k):
         """Return K_k (CSR, fixed pattern)."""
@@ -250,14 +261,14 @@ class _Factors:
         self.solver = solver
         self.made = {}
 
-    def factor(self, a, real):
+    def factor(self, a, real, upper=None):
         if self.solver != 'pardiso':
             return eigen.factorise(a, 'scipy', positive_definite=True), True
         old = self.made.get(real)
         if old is None:
             self.made[real] = eigen.factorise(a, 'pardiso', positive_definite=True)
             return self.made[real], False
-        old.refactor(a)
+        old.refactor(a, upper=upper)
         return old, False
 
     def free(self):
@@ -312,7 +323,7 @@ def solve_gear_cyclic(sector, material, n_modes, unit_loads=None, solver='auto',
                 kk, mm = hm.stiffness(k), hm.mass(k)
                 want = min(n_modes if real else n_pair, kk.shape[0] - 2)
                 ta = time.perf_counter()
-                fac, own = facs.factor(kk, real)
+                fac, own = facs.factor(kk, real, upper=hm.upper(kk))
                 tb = time.perf_counter()
                 cut = _nth(cand, n_modes, threshold) if prune else np.inf
                 # the modes below the n-th lowest kept so far (the cut only falls as modes are

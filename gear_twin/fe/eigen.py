@@ -117,8 +117,22 @@ class _PardisoFactor:
         upper.data = np.ascontiguousarray(upper.data, dtype=complex if self.complex else float)
         return upper
 
-    def refactor(self, a):
-        """Numeric factorisation of a (same sparsity pattern as the first matrix)."""
+    def refactor(self, a, upper=None):
+        """
+        Numeric factorisation of a (same sparsity pattern as the first matrix).
+
+        upper: the data of a's upper triangle in the analysed pattern's order, when the caller
+        has it (``cyclic.HarmonicMatrices.upper``): skips the triu and sort of a.
+        """
+        if upper is not None:
+            if upper.shape != self._a.data.shape:
+                raise ValueError(f'refactor: {upper.size} upper-triangle entries, the analysed'
+                                 f' pattern has {self._a.data.size}')
+            dtype = complex if self.complex else float
+            self._a = sp.csr_matrix((np.ascontiguousarray(upper, dtype=dtype), self._a.indices,
+                                     self._a.indptr), shape=self._a.shape)
+            self._call(22, np.zeros((self.n, 1)))
+            return
         upper = self._upper(a)
         if upper.nnz != self._a.nnz or not (np.array_equal(upper.indptr, self._a.indptr)
                                             and np.array_equal(upper.indices,
