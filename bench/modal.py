@@ -154,11 +154,13 @@ def ccx_comparison(per_k, sectors, basis, nd, n_modes):
 
 def one_ring_check(name, parts, gearset, method):
     """
-    Modal solve of one gear's full ring rebuilt from its sector (the same FE model as the cyclic
-    one); print it beside that gear's kept cyclic modes. Return (seconds, max diff %).
+    Solve the modes of one gear's full ring rebuilt from its sector; return (seconds, diff %).
+
+    The ring is the same FE model as the cyclic one; its lowest modes are printed beside that
+    gear's kept cyclic modes, and the largest difference (%) is returned.
     """
     from gear_twin.fe import assembly, eigen
-    sec, res, ring = parts[name][0], parts[name][1], parts[name][2]
+    res, ring = parts[name][1], parts[name][2]
     f_cyc = res.modes.frequencies_hz
     n = max(int(f_cyc.size), 1)
     t0 = time.perf_counter()
