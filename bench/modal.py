@@ -97,10 +97,11 @@ def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2,
     """
     Run ccx's cyclic-symmetry modal analysis of each gear's sector; return ({g: {k: Hz}}, s).
 
-    timeout: seconds for all sectors together (None: no limit). Returns (None, seconds) when
-    ccx fails or the time is up (the run is stopped; the reason is printed), so that the bench
-    still prints its last line. kept_only: nodal diameters 0 .. (highest kept) + 1 instead of
-    0 .. z/2 (the kept modes are checked, not that no other diameter has a lower one).
+    timeout: seconds for all sectors together (None: no limit). When ccx fails or the time is
+    up (the run is stopped; the reason is printed) the seconds are None and the dict holds the
+    gears done before, so that the bench still compares those and prints its last line.
+    kept_only: nodal diameters 0 .. (highest kept) + 1 instead of 0 .. z/2 (the kept modes are
+    checked, not that no other diameter has a lower one).
     """
     out, seconds = {}, 0.0
     env = {'OMP_NUM_THREADS': str(threads), 'CCX_NPROC_EQUATION_SOLVER': str(threads),
@@ -122,13 +123,13 @@ def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2,
             seconds += time.perf_counter() - t0
             print(f'CalculiX cyclic on {inp} stopped at the --ccx-timeout of {timeout:g} s'
                   f' ({seconds:.0f} s in ccx): no CalculiX comparison', flush=True)
-            return None, seconds
+            return out, None
         seconds += time.perf_counter() - t0
         dat = Path(workdir) / f'{stem}.dat'
         if res.returncode != 0 or not dat.exists():
             print(f'ccx failed on {inp} (exit {res.returncode}): {res.stdout[-1500:]}',
                   flush=True)
-            return None, seconds
+            return out, None
         out[name] = cyclic.read_ccx_cyclic_frequencies(dat)
         print(f'CalculiX cyclic {exe} on {inp}: {time.perf_counter() - t0:.1f} s', flush=True)
     return out, seconds
@@ -150,6 +151,30 @@ def ccx_comparison(per_k, sectors, basis, nd, n_modes):
         print(f'{i + 1:5d}  {names[basis.mode_gear[i]]:6s} {nd[i]:3d} {f[i]:22.3f}'
               f' {f_ccx[i]:22.3f} {rel[i]:+10.4f} {rows[i][2]:7d}')
     return float(np.max(np.abs(rel)))
+
+
+def ccx_gear_comparison(per_k, sectors, basis, nd):
+    """
+    Compare the kept modes of the gears CalculiX finished; return the largest difference (%).
+
+    For a CalculiX run stopped before the last gear: each finished gear's kept modes against
+    the lowest of that gear's CalculiX modes (ccx_seconds stays nan).
+    """
+    f = basis.frequencies
+    worst = float('nan')
+    for g, name in enumerate(('pinion', 'wheel')):
+        mine = np.nonzero(basis.mode_gear == g)[0]
+        if name not in per_k or mine.size == 0:
+            continue
+        fk, kk = cyclic.ring_frequencies(per_k[name], sectors[name].teeth, mine.size)
+        rel = 100.0 * (f[mine] - fk) / fk
+        print(f'{name} only (CalculiX finished this gear): mode, k, gear_twin, CalculiX (Hz),'
+              ' diff (%), ccx k')
+        for j, i in enumerate(mine):
+            print(f'{i + 1:5d} {nd[i]:3d} {f[i]:14.3f} {fk[j]:14.3f} {rel[j]:+10.4f}'
+                  f' {kk[j]:5d}')
+        worst = float(np.nanmax([worst, np.max(np.abs(rel))]))
+    return worst
 
 
 def one_ring_check(name, parts, gearset, method):
@@ -239,8 +264,10 @@ def main(argv=None):
         per_k, ccx_run = run_ccx_cyclic(exe, sectors, gearset.material, kept, work,
                                         timeout=args.ccx_timeout or None,
                                         kept_only=args.ccx_diameters == 'kept')
-        if per_k is not None:
+        if ccx_run is not None:
             ccx_s, diff = ccx_run, ccx_comparison(per_k, sectors, basis, nd, n_modes)
+        elif per_k:
+            diff = ccx_gear_comparison(per_k, sectors, basis, nd)
 
     full_s, full_diff = float('nan'), float('nan')
 
