@@ -9,17 +9,24 @@ Benchmark: the FE precompute of the paper-scale gear pair, cyclic symmetry again
    MODEL``, ``*SELECT CYCLIC SYMMETRY MODES`` over k = 0 .. z/2; ccx installed with apt-get if
    absent): ``ccx_seconds`` (both sectors), ``ratio_vs_ccx`` = seconds / ccx_seconds,
    ``max_freq_diff_pct`` = the largest difference of the kept frequencies (same mesh).
+   ``--ccx-timeout`` (default 900 s for both sectors; CalculiX took 712 s for the pinion
+   sector alone at load 9) stops it: ccx keys nan, the rest of the bench still runs.
 3. The full-ring path (``precompute.build_basis``, one solve of both whole gears):
    ``--full pair`` (default) the full-pair mesh of ``mesh.mesh_gear_pair`` (fine elements only on
    the teeth in mesh, so its frequencies differ from the cyclic model's by discretisation),
    ``--full ring`` the rings rebuilt from the same sectors (same FE model: the exact check, but
    every tooth fine: much larger than the pair mesh), ``--full none``. ``full_seconds``,
    ``cyclic_speedup`` = full_seconds / seconds, ``full_freq_diff_pct`` (largest difference of the
-   frequencies, cyclic vs this full ring).
+   frequencies, cyclic vs this full ring). ``--full pinion-ring`` / ``wheel-ring``: the modal
+   solve of one gear's ring of the same sectors (the exact check at the paper scale, where
+   both rings, 1.55 M dofs, do not fit: the pinion's is 0.5 M dofs), compared over that gear's
+   kept modes; ``full_seconds`` is then that solve alone.
 
 Usage: .venv/bin/python bench/modal.py [--preset paper] [--order 2] [--modes N]
-                                       [--solver auto|pardiso|scipy] [--full pair|ring|none]
-                                       [--workdir DIR] [--no-ccx]
+                                       [--solver auto|pardiso|scipy]
+                                       [--full pair|ring|pinion-ring|wheel-ring|none]
+                                       [--workdir DIR] [--no-ccx] [--ccx-timeout S]
+                                       [--ccx-diameters all|kept]
 Last line: ``modal: nodes=<n> dofs=<d> modes=<k> seconds=<s> peak_rss_mb=<m> f1_hz=<f>
 ccx_seconds=<c> ratio_vs_ccx=<s/c> max_freq_diff_pct=<p> full_seconds=<s> cyclic_speedup=<x>
 full_freq_diff_pct=<p>`` (nodes and dofs of the full rings the cyclic model stands for).
@@ -85,27 +92,122 @@ def ccx_safe_fields(inp):
     return changed
 
 
-def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2):
-    """Run ccx's cyclic-symmetry modal analysis of each gear's sector; return ({g: {k: Hz}}, s)."""
+def run_ccx_cyclic(exe, sectors, material, nodal_diameters, workdir, threads=2,
+                   timeout=None, kept_only=False):
+    """
+    Run ccx's cyclic-symmetry modal analysis of each gear's sector; return ({g: {k: Hz}}, s).
+
+    timeout: seconds for all sectors together (None: no limit). When ccx fails or the time is
+    up (the run is stopped; the reason is printed) the seconds are None and the dict holds the
+    gears done before, so that the bench still compares those and prints its last line.
+    kept_only: nodal diameters 0 .. (highest kept) + 1 instead of 0 .. z/2 (the kept modes are
+    checked, not that no other diameter has a lower one).
+    """
     out, seconds = {}, 0.0
     env = {'OMP_NUM_THREADS': str(threads), 'CCX_NPROC_EQUATION_SOLVER': str(threads),
            'PATH': '/usr/bin:/bin'}
     for name, sec in sectors.items():
         nd = nodal_diameters[name]
         stem = f'{name}_sector'
+        nd_max = min(max(nd, default=0) + 1, sec.teeth // 2) if kept_only else None
         inp = cyclic.write_ccx_cyclic_inp(sec, Path(workdir) / f'{stem}.inp', material,
-                                          cyclic.ccx_modes_needed(nd) if len(nd) else 2)
+                                          cyclic.ccx_modes_needed(nd) if len(nd) else 2,
+                                          nd_max=nd_max)
         ccx_safe_fields(inp)
+        left = None if timeout is None else max(timeout - seconds, 1.0)
         t0 = time.perf_counter()
-        res = subprocess.run([exe, '-i', stem], cwd=workdir, capture_output=True, text=True,
-                             env=env)
+        try:
+            res = subprocess.run([exe, '-i', stem], cwd=workdir, capture_output=True,
+                                 text=True, env=env, timeout=left)
+        except subprocess.TimeoutExpired:
+            seconds += time.perf_counter() - t0
+            print(f'CalculiX cyclic on {inp} stopped at the --ccx-timeout of {timeout:g} s'
+                  f' ({seconds:.0f} s in ccx): no CalculiX comparison', flush=True)
+            return out, None
         seconds += time.perf_counter() - t0
         dat = Path(workdir) / f'{stem}.dat'
         if res.returncode != 0 or not dat.exists():
-            raise SystemExit(f'ccx failed on {inp} (exit {res.returncode}): {res.stdout[-1500:]}')
+            print(f'ccx failed on {inp} (exit {res.returncode}): {res.stdout[-1500:]}',
+                  flush=True)
+            return out, None
         out[name] = cyclic.read_ccx_cyclic_frequencies(dat)
         print(f'CalculiX cyclic {exe} on {inp}: {time.perf_counter() - t0:.1f} s', flush=True)
     return out, seconds
+
+
+def ccx_comparison(per_k, sectors, basis, nd, n_modes):
+    """Print the kept frequencies beside CalculiX's; return the largest difference (%)."""
+    f = basis.frequencies
+    rows = []
+    for name in ('pinion', 'wheel'):
+        fk, kk = cyclic.ring_frequencies(per_k[name], sectors[name].teeth, n_modes)
+        rows.extend((float(a), name, int(b)) for a, b in zip(fk, kk))
+    rows.sort()
+    f_ccx = np.array([r[0] for r in rows[:n_modes]])
+    rel = 100.0 * (f - f_ccx) / f_ccx
+    print(' mode  gear    k   gear_twin cyclic (Hz)   CalculiX cyclic (Hz)   diff (%)   ccx k')
+    names = ('pinion', 'wheel')
+    for i in range(n_modes):
+        print(f'{i + 1:5d}  {names[basis.mode_gear[i]]:6s} {nd[i]:3d} {f[i]:22.3f}'
+              f' {f_ccx[i]:22.3f} {rel[i]:+10.4f} {rows[i][2]:7d}')
+    return float(np.max(np.abs(rel)))
+
+
+def ccx_gear_comparison(per_k, sectors, basis, nd):
+    """
+    Compare the kept modes of the gears CalculiX finished; return the largest difference (%).
+
+    For a CalculiX run stopped before the last gear: each finished gear's kept modes against
+    the lowest of that gear's CalculiX modes (ccx_seconds stays nan).
+    """
+    f = basis.frequencies
+    worst = float('nan')
+    for g, name in enumerate(('pinion', 'wheel')):
+        mine = np.nonzero(basis.mode_gear == g)[0]
+        if name not in per_k or mine.size == 0:
+            continue
+        fk, kk = cyclic.ring_frequencies(per_k[name], sectors[name].teeth, mine.size)
+        rel = 100.0 * (f[mine] - fk) / fk
+        print(f'{name} only (CalculiX finished this gear): mode, k, gear_twin, CalculiX (Hz),'
+              ' diff (%), ccx k')
+        for j, i in enumerate(mine):
+            print(f'{i + 1:5d} {nd[i]:3d} {f[i]:14.3f} {fk[j]:14.3f} {rel[j]:+10.4f}'
+                  f' {kk[j]:5d}')
+        worst = float(np.nanmax([worst, np.max(np.abs(rel))]))
+    return worst
+
+
+def one_ring_check(name, parts, gearset, method):
+    """
+    Solve the modes of one gear's full ring rebuilt from its sector; return (seconds, diff %).
+
+    The ring is the same FE model as the cyclic one; its lowest modes are printed beside that
+    gear's kept cyclic modes, and the largest difference (%) is returned.
+    """
+    from gear_twin.fe import assembly, eigen
+    res, ring = parts[name][1], parts[name][2]
+    f_cyc = res.modes.frequencies_hz
+    n = max(int(f_cyc.size), 1)
+    t0 = time.perf_counter()
+    mat = assembly.Elasticity.from_material(gearset.material)
+    free = assembly.free_dofs(ring.n_nodes, ring.node_sets[f'{name}_bore'])
+    k = assembly.reduce_matrix(assembly.stiffness_matrix(ring.nodes, ring.elements, mat), free)
+    m = assembly.reduce_matrix(assembly.mass_matrix(ring.nodes, ring.elements, mat), free)
+    fac = eigen.factorise(k, 'pardiso', positive_definite=True)
+    full = eigen.modes(k, m, n, solver='pardiso', shift=0.0, factor=fac, method=method)
+    fac.free()
+    seconds = time.perf_counter() - t0
+    f_ring = full.frequencies_hz
+    rel = 100.0 * (f_cyc - f_ring[:f_cyc.size]) / f_ring[:f_cyc.size]
+    mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f'{name} full ring of the same sector: {ring.n_nodes} nodes, {free.size} free dofs,'
+          f' {seconds:.1f} s (assembly, factorisation, {n} modes), peak RSS of the process'
+          f' now {mb:.0f} MB', flush=True)
+    print(' mode   k   cyclic (Hz)   full ring (Hz)   diff (%)')
+    for i in range(f_cyc.size):
+        print(f'{i + 1:5d} {int(res.modes.nodal_diameter[i]):3d} {f_cyc[i]:13.3f}'
+              f' {f_ring[i]:16.3f} {rel[i]:+10.5f}')
+    return seconds, float(np.max(np.abs(rel))) if rel.size else float('nan')
 
 
 def main(argv=None):
@@ -117,11 +219,18 @@ def main(argv=None):
     ap.add_argument('--modes', type=int, default=None)
     ap.add_argument('--solver', default='auto', choices=('auto', 'pardiso', 'scipy'))
     ap.add_argument('--eigen', default='arpack', choices=('arpack', 'block'))
-    ap.add_argument('--full', default='pair', choices=('pair', 'ring', 'none'),
+    ap.add_argument('--full', default='pair',
+                    choices=('pair', 'ring', 'pinion-ring', 'wheel-ring', 'none'),
                     help='full-ring reference: the pair mesh, the rings of the same sectors,'
                          ' or none')
     ap.add_argument('--workdir', default=None)
     ap.add_argument('--no-ccx', action='store_true', help='skip CalculiX (no comparison)')
+    ap.add_argument('--ccx-timeout', type=float, default=900.0,
+                    help='seconds for the CalculiX runs of both sectors (0: no limit);'
+                         ' stopped runs give ccx_seconds=nan')
+    ap.add_argument('--ccx-diameters', default='all', choices=('all', 'kept'),
+                    help='nodal diameters CalculiX solves: all 0 .. z/2, or 0 .. the highest'
+                         ' kept + 1')
     args = ap.parse_args(argv)
     gearset = load_gearset(args.config)
     n_modes = gearset.model.n_modes if args.modes is None else args.modes
@@ -152,23 +261,19 @@ def main(argv=None):
         sectors = {n: parts[n][0] for n in parts}
         kept = {n: [nd[i] for i in range(n_modes) if basis.mode_gear[i] == g]
                 for g, n in enumerate(('pinion', 'wheel'))}
-        per_k, ccx_s = run_ccx_cyclic(exe, sectors, gearset.material, kept, work)
-        rows = []
-        for name in ('pinion', 'wheel'):
-            fk, kk = cyclic.ring_frequencies(per_k[name], sectors[name].teeth, n_modes)
-            rows.extend((float(a), name, int(b)) for a, b in zip(fk, kk))
-        rows.sort()
-        f_ccx = np.array([r[0] for r in rows[:n_modes]])
-        rel = 100.0 * (f - f_ccx) / f_ccx
-        diff = float(np.max(np.abs(rel)))
-        print(' mode  gear    k   gear_twin cyclic (Hz)   CalculiX cyclic (Hz)   diff (%)   ccx k')
-        names = ('pinion', 'wheel')
-        for i in range(n_modes):
-            print(f'{i + 1:5d}  {names[basis.mode_gear[i]]:6s} {nd[i]:3d} {f[i]:22.3f}'
-                  f' {f_ccx[i]:22.3f} {rel[i]:+10.4f} {rows[i][2]:7d}')
+        per_k, ccx_run = run_ccx_cyclic(exe, sectors, gearset.material, kept, work,
+                                        timeout=args.ccx_timeout or None,
+                                        kept_only=args.ccx_diameters == 'kept')
+        if ccx_run is not None:
+            ccx_s, diff = ccx_run, ccx_comparison(per_k, sectors, basis, nd, n_modes)
+        elif per_k:
+            diff = ccx_gear_comparison(per_k, sectors, basis, nd)
 
     full_s, full_diff = float('nan'), float('nan')
-    if args.full != 'none':
+
+    if args.full in ('pinion-ring', 'wheel-ring'):
+        full_s, full_diff = one_ring_check(args.full.split('-')[0], parts, gearset, args.eigen)
+    elif args.full != 'none':
         mesh = None
         if args.full == 'ring':
             mesh, _ = pair_ring_mesh({n: parts[n][2] for n in parts})
