@@ -438,6 +438,31 @@ def test_unmodified_ltca_stiffness_equals_fe_mesh_stiffness_curve(plain, basis):
     assert lo < -1e-4 and hi > geom.path_of_contact + 1e-4
 
 
+def test_basis_fe_curve_is_the_loaded_curve_at_the_rated_load(paper, plain, basis):
+    """The basis's FE curve (``tabulated``) has the LTCA's contact law at the rated load."""
+    geom = pair_geometry(paper)
+    w = tc.rated_normal_force(paper, geom)
+    assert basis.stats()['mesh_stiffness_load'] == pytest.approx(w, rel=1e-12)
+    s_g, pb = basis.s_grid, geom.base_pitch
+    # A fixed point: each grid position's contact compliance at its own share of the load.
+    share = np.where(s_g < pb,
+                     np.interp(s_g / pb, basis.phase_grid, basis.load_share[:, 0]),
+                     np.interp(s_g / pb - 1.0, basis.phase_grid, basis.load_share[:, 1]))
+    contact = tc.LineContact.of(paper, geom).compliance(s_g, w * np.maximum(share, 0.05))
+    again = mesh_stiffness_curve(s_g, basis.compliance, basis.cross_compliance, pb,
+                                 geom.path_of_contact, contact)
+    np.testing.assert_allclose(basis.mesh_stiffness, again.stiffness, rtol=1e-10)
+    np.testing.assert_allclose(basis.load_share, again.load_share, rtol=0, atol=1e-10)
+    # The load-independent Hertz term made the curve stiffer (the ~50 % too stiff pair).
+    b = min(paper.pinion.face_width, paper.wheel.face_width)
+    linear = mesh_stiffness_curve(s_g, basis.compliance, basis.cross_compliance, pb,
+                                  geom.path_of_contact, hertz_compliance(paper.material, b))
+    assert linear.mean > 1.05 * again.mean
+    # Second route: the nonlinear LTCA of the unmodified pair, same basis, same load.
+    res = tc.ltca(plain, basis, loads=[w], n_phase=400)
+    assert res.stiffness_secant[0].mean() == pytest.approx(again.mean, rel=0.02)
+
+
 def test_tip_relief_lowers_lste_and_the_chart_minimum_is_the_design_relief(paper, basis):
     amounts = np.arange(0.0, 8.01e-6, 0.5e-6)
     pp = tc.relief_chart(paper, amounts, basis=basis)

@@ -156,10 +156,8 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         vm_all.append(vmg)
         offset += verts.size
     t4 = time.perf_counter()
-    hertz = static.hertz_compliance(gearset.material,
-                                    min(gearset.pinion.face_width, gearset.wheel.face_width))
-    curve = static.mesh_stiffness_curve(parts['pinion'][0].mesh.s_grid, compliance, cross,
-                                        geom.base_pitch, geom.path_of_contact, hertz)
+    curve, contact, contact_load = static.rated_mesh_stiffness_curve(
+        gearset, geom, parts['pinion'][0].mesh.s_grid, compliance, cross)
     sectors = {}
     ring_nodes = ring_elements = 0
     mass = volume = 0.0
@@ -197,7 +195,8 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         'residual_mass': max(sectors[n]['residual_mass'] for n in GEARS),
         'residual_stiffness': max(sectors[n]['residual_stiffness'] for n in GEARS),
         'residual_equation': max(sectors[n]['residual_equation'] for n in GEARS),
-        'hertz_compliance': hertz, 'mesh_stiffness_mean': curve.mean, 'volume': volume,
+        'contact_compliance_rated': contact, 'mesh_stiffness_load': contact_load,
+        'mesh_stiffness_mean': curve.mean, 'volume': volume,
         'mass': mass, **per_gear, 'nodal_diameter': nd, 'wave': wave, 'sectors': sectors,
         # what the viewer reads (placement of the pair, reference contact), as the full path
         'mesh_metadata': dict(parts['pinion'][0].mesh.metadata, kind='gear_sectors',

@@ -134,10 +134,8 @@ def build_basis(gearset, preset='medium', order=2, n_modes=None, solver='pardiso
         prog.start('stresses')
         f_unit = static.unit_load_vectors(mesh)                        # (3n, 2, S)
         participation = np.einsum('dn,dgs->nsg', shapes, f_unit)
-        hertz = static.hertz_compliance(gearset.material,
-                                        min(gearset.pinion.face_width, gearset.wheel.face_width))
-        curve = static.mesh_stiffness_curve(unit.s_grid, unit.compliance, unit.cross,
-                                            geom.base_pitch, geom.path_of_contact, hertz)
+        curve, contact, contact_load = static.rated_mesh_stiffness_curve(
+            gearset, geom, unit.s_grid, unit.compliance, unit.cross)
         root_modes = static.modal_root_stress(mesh, mat, shapes, unit.root_node,
                                               unit.root_direction)
         surf_shapes = shapes.reshape(mesh.n_nodes, 3, n_modes)[verts].transpose(2, 0, 1)
@@ -153,7 +151,8 @@ def build_basis(gearset, preset='medium', order=2, n_modes=None, solver='pardiso
             'surface_triangles': int(tri.shape[0]), 'n_modes': n_modes,
             'n_contact': int(mesh.s_grid.size), 'solver': res.solver, 'eigen_method': method,
             'residual_mass': res.residual_mass, 'residual_stiffness': res.residual_stiffness,
-            'residual_equation': res.residual_equation, 'hertz_compliance': hertz,
+            'residual_equation': res.residual_equation, 'contact_compliance_rated': contact,
+            'mesh_stiffness_load': contact_load,
             'mesh_stiffness_mean': curve.mean, 'volume': float(np.sum(vols)),
             'mass': total_mass, 'volume_pinion': body_volume[0], 'volume_wheel': body_volume[1],
             'mass_pinion': gearset.material.density * body_volume[0],

@@ -4,17 +4,19 @@ Static unit-load solutions of the constrained FE model and what follows from the
 - ``unit_load_vectors``: a 1 N normal force on each reference tooth at each contact position,
   spread by the mesh's consistent line-load weights.
 - ``probe_matrix``: interpolation of nodal displacements at arbitrary points (FE shape functions).
-- ``hertz_compliance``: linearised Hertzian contact compliance of a tooth pair.
+- ``hertz_compliance``: linearised Hertzian contact compliance of a tooth pair (for comparison).
 - ``mesh_stiffness_curve``: the mesh stiffness over one mesh cycle from the tooth + body
-  compliance matrices of both gears in series with Hertz, load shared between the pairs in double
-  contact by compatibility of deflection (both pairs sit on the same line of action, so they
-  deflect by the same mesh deflection).
+  compliance matrices of both gears in series with a contact compliance, load shared between the
+  pairs in double contact by compatibility of deflection (both pairs sit on the same line of
+  action, so they deflect by the same mesh deflection); ``loaded_mesh_stiffness_curve`` with the
+  load-dependent flank contact at a load, ``rated_mesh_stiffness_curve`` the basis's curve.
 
 Tooth + body deflection at a contact point is measured where the line of action crosses the tooth
 centre line (half the tooth thickness below the loaded flank, on the same line of action): it has
 the same lever arm r_b about the gear centre as the contact point, so it carries the tooth bending,
-shear and body rotation, but not the singular local indentation under the load, which the Hertz
-compliance stands for.
+shear and body rotation, but not the singular local indentation under the load, which the
+contact compliance (``tooth_contact.LineContact``: Weber's flattening to the centre lines) stands
+for.
 """
 
 from dataclasses import dataclass
@@ -142,6 +144,58 @@ def mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact,
     share[two, 0] = f0 / (f0 + f1)
     share[two, 1] = f1 / (f0 + f1)
     return MeshStiffnessCurve(phase=phase, stiffness=k, load_share=share)
+
+
+def loaded_mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact, contact,
+                                load, n_phase=200, floor=0.05, tol=1e-12, max_iter=100):
+    """
+    Mesh stiffness curve at a load, with a load-dependent contact compliance (a fixed point).
+
+    contact(s, F): secant contact compliance (m/N) of a pair at s under F (N), e.g.
+    ``gear_twin.model.tooth_contact.LineContact.compliance``; load: the normal force (N). Each
+    grid position gets the contact compliance at the load it carries in ``mesh_stiffness_curve``
+    (load x share of its pair: pair 0 below one base pitch, pair 1 above), floored at
+    ``floor`` x load as the LTCA's pair table does; iterated until the shares move by <= tol.
+    The same FE compliance and contact as the LTCA (``tooth_contact.ltca``) on the theoretical
+    path, without extended contact or relief: the ``tabulated`` stiffness model's curve.
+    """
+    s_grid = np.asarray(s_grid, dtype=float)
+    if not (np.isfinite(load) and load > 0.0):
+        raise ValueError(f'loaded_mesh_stiffness_curve: load = {load!r} N, must be > 0')
+    first = s_grid < base_pitch
+    share = np.ones(s_grid.size)
+    for _ in range(max_iter):
+        c = contact(s_grid, load * np.maximum(share, floor))
+        curve = mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact, c,
+                                     n_phase=n_phase)
+        new = np.where(first,
+                       np.interp(s_grid / base_pitch, curve.phase, curve.load_share[:, 0]),
+                       np.interp(s_grid / base_pitch - 1.0, curve.phase, curve.load_share[:, 1]))
+        if np.max(np.abs(new - share)) <= tol:
+            return curve
+        share = new
+    raise RuntimeError(f'loaded_mesh_stiffness_curve: load shares not converged to {tol:g} in '
+                       f'{max_iter} iterations')
+
+
+def rated_mesh_stiffness_curve(gearset, geom, s_grid, compliance, cross):
+    """
+    Return the basis's FE mesh-stiffness curve: ``loaded_mesh_stiffness_curve`` at the rated load.
+
+    The flank contact is the LTCA's (``tooth_contact.LineContact``, plane strain), so the
+    ``tabulated`` stiffness model and ``ltca`` share one FE compliance and one contact law.
+    The curve is that of the rated load of the config the basis is computed from (the FE hash
+    leaves the rating out, so a basis serves every rating; the ``ltca`` model re-solves at the
+    gear set's own load). Returns (curve, mean contact compliance over the grid at the rated
+    load (m/N), the rated normal force (N)).
+    """
+    from gear_twin.model.tooth_contact import LineContact, rated_normal_force
+    contact = LineContact.of(gearset, geom)
+    load = rated_normal_force(gearset, geom)
+    curve = loaded_mesh_stiffness_curve(s_grid, compliance, cross, geom.base_pitch,
+                                        geom.path_of_contact, contact.compliance, load)
+    return (curve, float(np.mean(contact.compliance(np.asarray(s_grid, dtype=float), load))),
+            float(load))
 
 
 # ---------------------------------------------------------------------------------------------
