@@ -62,7 +62,7 @@ import math
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import N_CACHE, pair_kernel
+from gear_twin.model.pair_kernel import N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -678,7 +678,9 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
             out, pair_out, contact, modal_q, np.empty(nn), np.empty(nn), np.empty(nn),
             np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nh), np.empty(nh),
             np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
-            np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm), state._ecache, state._ckey]
+            np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm), state._ecache, state._ckey,
+            t['tq_re'], t['tq_im'], np.zeros((nj + 1, nn)), np.zeros((nj, 2, nn)),
+            np.zeros((nn, 4))]
     assert args[PAIR_TORQUE_ARG] is torque and args[PAIR_SPEED_ARG] is speed
     return args
 
@@ -825,9 +827,16 @@ def _build_pair_tables(model):
         pp = _pair_participation_table(model)
         p0 = pp[:, :, 0, :]
         ps = (pp[:, :, 1, :] - p0) / width[None, :, None]
+    # Taylor coefficients of phi_5(lambda h) in h / dt (pieces shorter than a step):
+    # tq[q] = (lambda dt)^q / (q + 5)!, as many as the kernel's term count can ask for.
+    lam = model._tables['lam_re'] + 1j * model._tables['lam_im']
+    tq = np.empty((PIECE_TAYLOR_TERMS, nm), complex)
+    tq[0] = INV_FACTORIAL[LOBATTO.size]
+    for q in range(1, PIECE_TAYLOR_TERMS):
+        tq[q] = tq[q - 1] * lam * model.dt / (LOBATTO.size + q)
     c = np.ascontiguousarray
     return {'cph': c(cph), 'kt': c(table.stiffness), 'r0t': c(r0), 'rst': c(slope),
-            'okt': c(ok), 'p0t': c(p0), 'pst': c(ps)}
+            'okt': c(ok), 'p0t': c(p0), 'pst': c(ps), 'tq_re': c(tq.real), 'tq_im': c(tq.imag)}
 
 
 def _pair_participation_table(model):

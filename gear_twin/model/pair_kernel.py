@@ -35,7 +35,8 @@ NN = 5                        # Lobatto nodes per piece (compile-time constant)
 GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
 TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
 MAX_EVENTS = 64               # contact events per step before the step is forced through
-N_CACHE = 8                   # cached node exponentials of full steps, by contact stiffness
+PIECE_TAYLOR_TERMS = 60       # Taylor terms of phi_5 on a piece (the kernel's cap)
+N_CACHE = 256                 # cached node exponentials of full steps (hashed, keyed by K)
 
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
@@ -59,6 +60,55 @@ def _expm(k, c, m, s):
         sn = s
     ea = math.exp(a * s)
     return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+
+
+@_inline
+def _expm_nodes(k, c, m, h, x1, en):
+    """
+    e^{A s} at the inner Lobatto nodes s = (x1, 1/2, 1 - x1, 1) h into en[1:5] (rows e11..e22).
+
+    Two sine/cosine/exponential evaluations (at x1 h and h / 2) instead of four: the others by
+    the double-angle and difference formulas (underdamped; otherwise each node directly).
+    """
+    a = -0.5 * c / m
+    b2 = k / m - a * a
+    if b2 > 0.0:
+        b = math.sqrt(b2)
+        c1 = math.cos(b * x1 * h)
+        s1 = math.sin(b * x1 * h)
+        c2 = math.cos(0.5 * b * h)
+        s2 = math.sin(0.5 * b * h)
+        c4 = 1.0 - 2.0 * s2 * s2
+        s4 = 2.0 * s2 * c2
+        c3 = c4 * c1 + s4 * s1
+        s3 = s4 * c1 - c4 * s1
+        e1 = math.exp(a * x1 * h)
+        e2 = math.exp(0.5 * a * h)
+        e4 = e2 * e2
+        e3 = e4 / e1
+        ib = 1.0 / b
+        km = k / m
+        for jn in range(1, 5):
+            if jn == 1:
+                cs, sn, ea = c1, s1 * ib, e1
+            elif jn == 2:
+                cs, sn, ea = c2, s2 * ib, e2
+            elif jn == 3:
+                cs, sn, ea = c3, s3 * ib, e3
+            else:
+                cs, sn, ea = c4, s4 * ib, e4
+            en[jn, 0] = ea * (cs - a * sn)
+            en[jn, 1] = ea * sn
+            en[jn, 2] = -ea * km * sn
+            en[jn, 3] = ea * (cs + a * sn)
+    else:
+        for jn in range(1, 5):
+            xi = x1 if jn == 1 else (0.5 if jn == 2 else (1.0 - x1 if jn == 3 else 1.0))
+            e11, e12, e21, e22 = _expm(k, c, m, xi * h)
+            en[jn, 0] = e11
+            en[jn, 1] = e12
+            en[jn, 2] = e21
+            en[jn, 3] = e22
 
 
 @_inline
@@ -161,7 +211,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes, cmat, ifact,
                 st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
                 xs, vs, svals, ra, rb, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
-                ecache, ckey):
+                ecache, ckey, tq_re, tq_im, fjn, abm, enode):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
@@ -183,10 +233,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
     lam_abs_max = 0.0
     for i in range(nm):
         lam_abs_max = max(lam_abs_max, math.hypot(lam_re[i], lam_im[i]))
-    n_cached = 0
-    for i in range(ckey.size):
-        if ckey[i] > 0.0:
-            n_cached += 1
+    n_cache = ckey.size
 
     t = st[0]
     phi0 = st[1]
@@ -290,29 +337,27 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 xs[0] = x
                 vs[0] = v
                 svals[0] = 0.0
-                ci = -1
-                if full and not free and nh_use == 0:
-                    for i in range(n_cached):
-                        if ckey[i] == kc:
-                            ci = i
-                            break
-                    if ci < 0 and n_cached < ckey.size:
-                        ci = n_cached
-                        ckey[ci] = kc
-                        n_cached += 1
-                        for jn in range(1, nn):
-                            e11, e12, e21, e22 = _expm(kc, c, m, nodes[jn] * dt)
-                            ecache[ci, jn, 0] = e11
-                            ecache[ci, jn, 1] = e12
-                            ecache[ci, jn, 2] = e21
-                            ecache[ci, jn, 3] = e22
+                # Node exponentials: of a full step from the cache (hashed by cell and touching
+                # set, keyed by the contact stiffness), of a piece from two sin/cos/exp.
+                ec = enode
+                if not free and nh_use == 0:
+                    if full:
+                        hk = lev * 97 + cc * 7919
+                        for j in range(nj):
+                            if act[j] != 0:
+                                hk += 1 << (j % 16)
+                        ec = ecache[hk % n_cache]
+                        if ckey[hk % n_cache] != kc:
+                            ckey[hk % n_cache] = kc
+                            _expm_nodes(kc, c, m, dt, nodes[1], ec)
+                    else:
+                        _expm_nodes(kc, c, m, h, nodes[1], ec)
                 for jn in range(1, nn):
                     s = nodes[jn] * h
                     svals[jn] = s
-                    if ci >= 0:
-                        xs[jn] = (ecache[ci, jn, 0] * hx + ecache[ci, jn, 1] * hv + px0
-                                  + pxs * s)
-                        vs[jn] = ecache[ci, jn, 2] * hx + ecache[ci, jn, 3] * hv + pxs
+                    if not free and nh_use == 0:
+                        xs[jn] = ec[jn, 0] * hx + ec[jn, 1] * hv + px0 + pxs * s
+                        vs[jn] = ec[jn, 2] * hx + ec[jn, 3] * hv + pxs
                     else:
                         xs[jn], vs[jn] = _state(s, free, kc, ca, m, x, v, fa, g1, hx, hv,
                                                 px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
@@ -463,6 +508,8 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 full = False
             # Mesh force of each pair at the nodes, and the modal oscillators over the piece.
             if nm > 0:
+                # Force of each touching pair at the nodes (fjn[j]) and the phase since the
+                # cell start (fjn[nj]); the modal force is sum_j (p0_j + ps_j w) F_j.
                 for jn in range(nn):
                     s = svals[jn]
                     dj = xs[jn]
@@ -471,22 +518,27 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                     damp_share = c * vs[jn] / kraw if not free else 0.0
                     # Pair deflection behind the series compliance.
                     dj = (dj + cs * (r0s + r1s * s)) / fser
-                    wph = w0 + fbar * s
-                    uj = uu[jn]
-                    for i in range(nm):
-                        uj[i] = 0.0
+                    fjn[nj, jn] = w0 + fbar * s
                     for j in range(nj):
-                        if act[j] == 0:
-                            continue
                         if act[j] == 1:
-                            fj = kk[j] * (dj - ra[j] - rb[j] * s + damp_share)
-                        else:
-                            fj = kk[j] * (dj + backlash + ra[j] + rb[j] * s + damp_share)
-                        p0 = p0t[j, lev]
-                        ps = pst[j, lev]
-                        for i in range(nm):
-                            uj[i] += fj * (p0[i] + ps[i] * wph)
+                            fjn[j, jn] = kk[j] * (dj - ra[j] - rb[j] * s + damp_share)
+                        elif act[j] == -1:
+                            fjn[j, jn] = kk[j] * (dj + backlash + ra[j] + rb[j] * s
+                                                  + damp_share)
                 if full:
+                    for jn in range(nn):
+                        uj = uu[jn]
+                        wph = fjn[nj, jn]
+                        for i in range(nm):
+                            uj[i] = 0.0
+                        for j in range(nj):
+                            if act[j] == 0:
+                                continue
+                            fj = fjn[j, jn]
+                            p0 = p0t[j, lev]
+                            ps = pst[j, lev]
+                            for i in range(nm):
+                                uj[i] += fj * (p0[i] + ps[i] * wph)
                     for i in range(nm):
                         ar = edr[i] * er[i] - edi[i] * ei[i]
                         ai = edr[i] * ei[i] + edi[i] * er[i]
@@ -496,12 +548,33 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         er[i] = ar if abs(ar) >= TINY else 0.0
                         ei[i] = ai if abs(ai) >= TINY else 0.0
                 else:
-                    for mm in range(NN):
-                        for i in range(nm):
-                            acc_b = 0.0
+                    # Monomial coefficients b_m of the modal force (sum_n C[n, m] u_n h),
+                    # formed per touching pair (mode-free) and then per mode.
+                    for j in range(nj):
+                        if act[j] == 0:
+                            continue
+                        for mm in range(NN):
+                            sa = 0.0
+                            sb = 0.0
                             for jn in range(NN):
-                                acc_b += cmat[jn, mm] * uu[jn, i]
-                            bm[mm, i] = acc_b * h
+                                cf = cmat[jn, mm] * fjn[j, jn]
+                                sa += cf
+                                sb += cf * fjn[nj, jn]
+                            abm[j, 0, mm] = sa * h
+                            abm[j, 1, mm] = sb * h
+                    for mm in range(NN):
+                        bmm = bm[mm]
+                        for i in range(nm):
+                            bmm[i] = 0.0
+                        for j in range(nj):
+                            if act[j] == 0:
+                                continue
+                            a_ = abm[j, 0, mm]
+                            b_ = abm[j, 1, mm]
+                            p0 = p0t[j, lev]
+                            ps = pst[j, lev]
+                            for i in range(nm):
+                                bmm[i] += p0[i] * a_ + ps[i] * b_
                     for i in range(nm):
                         zr[i] = lam_re[i] * h
                         zi[i] = lam_im[i] * h
@@ -509,22 +582,24 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                     if zmax <= 1.5:
                         n_terms = 1
                         bound = 1.0
-                        while bound > 1e-17 and n_terms < 60:
+                        while bound > 1e-17 and n_terms < PIECE_TAYLOR_TERMS:
                             bound *= zmax / (nn + n_terms)
                             n_terms += 1
+                        # phi_5(lambda h) = sum_q tq[q] (h / dt)^q, tq[q] = (lambda dt)^q / (q + 5)!
+                        th = h / dt
+                        prn = pr[nn]
+                        pin = pi[nn]
                         for i in range(nm):
-                            pr[nn, i] = ifact[nn]
-                            pi[nn, i] = 0.0
-                            pr[0, i] = ifact[nn]
-                            pi[0, i] = 0.0
+                            prn[i] = tq_re[0, i]
+                            pin[i] = 0.0
+                        thq = 1.0
                         for q in range(1, n_terms):
-                            rr = 1.0 / (nn + q)
+                            thq *= th
+                            tr = tq_re[q]
+                            ti = tq_im[q]
                             for i in range(nm):
-                                a = (pr[0, i] * zr[i] - pi[0, i] * zi[i]) * rr
-                                pi[0, i] = (pr[0, i] * zi[i] + pi[0, i] * zr[i]) * rr
-                                pr[0, i] = a
-                                pr[nn, i] += a
-                                pi[nn, i] += pi[0, i]
+                                prn[i] += tr[i] * thq
+                                pin[i] += ti[i] * thq
                         for jn in range(nn - 1, -1, -1):
                             for i in range(nm):
                                 pr[jn, i] = zr[i] * pr[jn + 1, i] - zi[i] * pi[jn + 1, i] \
