@@ -680,7 +680,7 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
             np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
             np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm), state._ecache, state._ckey,
             t['tq_re'], t['tq_im'], np.zeros((nj + 1, nn)), np.zeros((nj, 2, nn)),
-            np.zeros((nn, 4))]
+            np.zeros((nn, 4)), np.zeros((2, nn)), np.zeros((nj, 2), dtype=np.int8)]
     assert args[PAIR_TORQUE_ARG] is torque and args[PAIR_SPEED_ARG] is speed
     return args
 

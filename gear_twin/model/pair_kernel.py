@@ -207,11 +207,154 @@ def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
 
 
 @_jit
+def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                 pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s,
+                 dt):
+    """
+    Return (offset, slot, side) of the first contact event of the piece (slot -1: none).
+
+    Scans the node intervals of the candidate flanks (gcand) in order for a gap that changes
+    sign at a node or, grazing, at an extremum between two nodes (Hermite estimate, refined by
+    bisection on the gap rate), then locates the root by safeguarded Newton on the closed
+    form. Out of line: it runs on a small fraction of the pieces.
+    """
+    nh = ste_a.size
+    slot = -1
+    ev_side = 0
+    best = 1e300
+    for jn in range(1, NN):
+        s_lo = svals[jn - 1]
+        s_hi = svals[jn]
+        for j in range(nj):
+            for si in range(2):
+                if gcand[j, si] == 0:
+                    continue
+                side = 1 - 2 * si
+                # Gap on this side: > 0 touching. Current: touching iff act == side.
+                inside = act[j] == side
+                ga_, gra = _gap(side, gscan[0, jn - 1], gscan[1, jn - 1], ra[j],
+                                rb[j], s_lo, backlash, fser, cs, r0s, r1s)
+                gb_, grb = _gap(side, gscan[0, jn], gscan[1, jn], ra[j], rb[j],
+                                s_hi, backlash, fser, cs, r0s, r1s)
+                crossed = (gb_ < 0.0) if inside else (gb_ > 0.0)
+                e_lo = s_lo
+                e_hi = s_hi
+                if not crossed:
+                    # Grazing: an extremum of the gap towards 0 between the nodes.
+                    towards = (gra < 0.0 < grb) if inside else (gra > 0.0 > grb)
+                    if not towards:
+                        continue
+                    ds_ = s_hi - s_lo
+                    m0 = gra * ds_
+                    m1 = grb * ds_
+                    qa = 6.0 * ga_ + 3.0 * m0 - 6.0 * gb_ + 3.0 * m1
+                    qb = -6.0 * ga_ - 4.0 * m0 + 6.0 * gb_ - 2.0 * m1
+                    qc = m0
+                    tt = 0.5
+                    if abs(qa) > 1e-300:
+                        disc = max(qb * qb - 4.0 * qa * qc, 0.0)
+                        q1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
+                        q2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
+                        tt = q1 if 0.0 <= q1 <= 1.0 else q2
+                    elif qb != 0.0:
+                        tt = -qc / qb
+                    tt = min(max(tt, 0.0), 1.0)
+                    ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * ga_
+                           + (tt ** 3 - 2 * tt ** 2 + tt) * m0
+                           + (-2 * tt ** 3 + 3 * tt ** 2) * gb_
+                           + (tt ** 3 - tt ** 2) * m1)
+                    if (ext > GRAZE) if inside else (ext < -GRAZE):
+                        continue
+                    # Refine the extremum by bisection on the gap rate.
+                    a_lo = s_lo
+                    a_hi = s_hi
+                    for it in range(60):
+                        sm = 0.5 * (a_lo + a_hi)
+                        xm, vm = _state(sm, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                                        px0, pxs, xh_re, xh_im,
+                                        omh)
+                        if nh > 0:
+                            xm -= _ste(ste_a, ste_psi, pa, fbar, sm, False)
+                            vm -= _ste(ste_a, ste_psi, pa, fbar, sm, True)
+                        gm, grm = _gap(side, xm, vm, ra[j], rb[j], sm, backlash,
+                                       fser, cs, r0s, r1s)
+                        if (grm < 0.0) == inside:
+                            a_lo = sm
+                        else:
+                            a_hi = sm
+                        if a_hi - a_lo <= 1e-15 * dt:
+                            break
+                    xm, vm = _state(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                                    px0, pxs, xh_re, xh_im,
+                                    omh)
+                    if nh > 0:
+                        xm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, False)
+                        vm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, True)
+                    gm, grm = _gap(side, xm, vm, ra[j], rb[j], a_lo, backlash,
+                                   fser, cs, r0s, r1s)
+                    if (gm >= 0.0) if inside else (gm <= 0.0):
+                        continue
+                    e_hi = a_lo
+                # Root of the gap in (e_lo, e_hi]: safeguarded Newton, far side.
+                lo = e_lo
+                hi = e_hi
+                sx = 0.5 * (lo + hi)
+                root = hi
+                sg = 1.0 if inside else -1.0
+                for it in range(100):
+                    xm, vm = _state(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                    pxs, xh_re, xh_im,
+                                    omh)
+                    if nh > 0:
+                        xm -= _ste(ste_a, ste_psi, pa, fbar, sx, False)
+                        vm -= _ste(ste_a, ste_psi, pa, fbar, sx, True)
+                    gm, grm = _gap(side, xm, vm, ra[j], rb[j], sx, backlash,
+                                   fser, cs, r0s, r1s)
+                    g = sg * gm
+                    gd = sg * grm
+                    if g > 0.0:
+                        lo = sx
+                    else:
+                        hi = sx
+                    sn_ = sx - g / gd if gd != 0.0 else 0.5 * (lo + hi)
+                    if not (lo < sn_ < hi):
+                        sn_ = 0.5 * (lo + hi)
+                    if abs(sn_ - sx) <= 1e-14 * dt or hi - lo <= 1e-14 * dt:
+                        root = sn_ if lo < sn_ < hi else hi
+                        break
+                    sx = sn_
+                    root = hi
+                # The event time must be past the crossing (the gap on the far
+                # side), so that the pair's new state holds after it.
+                for it in range(8):
+                    if root >= hi:
+                        root = hi
+                        break
+                    xm, vm = _state(root, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                                    px0, pxs, xh_re, xh_im,
+                                    omh)
+                    if nh > 0:
+                        xm -= _ste(ste_a, ste_psi, pa, fbar, root, False)
+                    gm, grm = _gap(side, xm, 0.0, ra[j], rb[j], root, backlash,
+                                   fser, cs, r0s, r1s)
+                    if sg * gm < 0.0:
+                        break
+                    root = root + 1e-15 * dt * (4 ** it)
+                if root < best:
+                    best = root
+                    slot = j
+                    ev_side = side
+        if slot >= 0:
+            break
+    return best, slot, ev_side
+
+
+@_jit
 def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, ste_a, ste_psi,
                 lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes, cmat, ifact,
                 st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
                 xs, vs, svals, ra, rb, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
-                ecache, ckey, tq_re, tq_im, fjn, abm, enode):
+                ecache, ckey, tq_re, tq_im, fjn, abm, enode, gscan, gcand):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
@@ -365,142 +508,49 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 if attempt == 1 or n_events >= MAX_EVENTS:
                     break
                 # Scan the node intervals in order for a pair whose gap changes sign (at a
-                # node or, grazing, at an extremum between two nodes).
-                best = 1e300
-                for jn in range(1, nn):
-                    s_lo = svals[jn - 1]
-                    s_hi = svals[jn]
-                    dl = xs[jn - 1]
-                    vl = vs[jn - 1]
-                    dh = xs[jn]
-                    vh = vs[jn]
+                # node or, grazing, at an extremum between two nodes). First every gap and
+                # rate: a flank can have an event only if its gap can reach 0 at a node or its
+                # rate changes sign (bounds from the node extrema of delta and delta').
+                for jn in range(nn):
+                    dl = xs[jn]
+                    vl = vs[jn]
                     if nh > 0:
-                        dl -= _ste(ste_a, ste_psi, pa, fbar, s_lo, False)
-                        vl -= _ste(ste_a, ste_psi, pa, fbar, s_lo, True)
-                        dh -= _ste(ste_a, ste_psi, pa, fbar, s_hi, False)
-                        vh -= _ste(ste_a, ste_psi, pa, fbar, s_hi, True)
-                    for j in range(nj):
-                        if ra[j] == math.inf:
+                        dl -= _ste(ste_a, ste_psi, pa, fbar, svals[jn], False)
+                        vl -= _ste(ste_a, ste_psi, pa, fbar, svals[jn], True)
+                    gscan[0, jn] = dl
+                    gscan[1, jn] = vl
+                d_lo = d_hi = gscan[0, 0]
+                v_lo = v_hi = gscan[1, 0]
+                for jn in range(1, nn):
+                    d_lo = min(d_lo, gscan[0, jn])
+                    d_hi = max(d_hi, gscan[0, jn])
+                    v_lo = min(v_lo, gscan[1, jn])
+                    v_hi = max(v_hi, gscan[1, jn])
+                n_cand = 0
+                for j in range(nj):
+                    for si in range(2):
+                        side = 1 - 2 * si
+                        gcand[j, si] = 0
+                        if ra[j] == math.inf or act[j] == -side:
                             continue
-                        for side in (1, -1):
-                            if act[j] == -side:
-                                continue
-                            # Gap on this side: > 0 touching. Current: touching iff act == side.
-                            inside = act[j] == side
-                            ga_, gra = _gap(side, dl, vl, ra[j], rb[j], s_lo, backlash,
-                                            fser, cs, r0s, r1s)
-                            gb_, grb = _gap(side, dh, vh, ra[j], rb[j], s_hi, backlash,
-                                            fser, cs, r0s, r1s)
-                            crossed = (gb_ < 0.0) if inside else (gb_ > 0.0)
-                            e_lo = s_lo
-                            e_hi = s_hi
-                            if not crossed:
-                                # Grazing: an extremum of the gap towards 0 between the nodes.
-                                towards = (gra < 0.0 < grb) if inside else (gra > 0.0 > grb)
-                                if not towards:
-                                    continue
-                                ds_ = s_hi - s_lo
-                                m0 = gra * ds_
-                                m1 = grb * ds_
-                                qa = 6.0 * ga_ + 3.0 * m0 - 6.0 * gb_ + 3.0 * m1
-                                qb = -6.0 * ga_ - 4.0 * m0 + 6.0 * gb_ - 2.0 * m1
-                                qc = m0
-                                tt = 0.5
-                                if abs(qa) > 1e-300:
-                                    disc = max(qb * qb - 4.0 * qa * qc, 0.0)
-                                    q1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
-                                    q2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
-                                    tt = q1 if 0.0 <= q1 <= 1.0 else q2
-                                elif qb != 0.0:
-                                    tt = -qc / qb
-                                tt = min(max(tt, 0.0), 1.0)
-                                ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * ga_
-                                       + (tt ** 3 - 2 * tt ** 2 + tt) * m0
-                                       + (-2 * tt ** 3 + 3 * tt ** 2) * gb_
-                                       + (tt ** 3 - tt ** 2) * m1)
-                                if (ext > GRAZE) if inside else (ext < -GRAZE):
-                                    continue
-                                # Refine the extremum by bisection on the gap rate.
-                                a_lo = s_lo
-                                a_hi = s_hi
-                                for it in range(60):
-                                    sm = 0.5 * (a_lo + a_hi)
-                                    xm, vm = _state(sm, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                                    px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                    omh[:nh_use])
-                                    if nh > 0:
-                                        xm -= _ste(ste_a, ste_psi, pa, fbar, sm, False)
-                                        vm -= _ste(ste_a, ste_psi, pa, fbar, sm, True)
-                                    gm, grm = _gap(side, xm, vm, ra[j], rb[j], sm, backlash,
-                                                   fser, cs, r0s, r1s)
-                                    if (grm < 0.0) == inside:
-                                        a_lo = sm
-                                    else:
-                                        a_hi = sm
-                                    if a_hi - a_lo <= 1e-15 * dt:
-                                        break
-                                xm, vm = _state(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                omh[:nh_use])
-                                if nh > 0:
-                                    xm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, False)
-                                    vm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, True)
-                                gm, grm = _gap(side, xm, vm, ra[j], rb[j], a_lo, backlash,
-                                               fser, cs, r0s, r1s)
-                                if (gm >= 0.0) if inside else (gm <= 0.0):
-                                    continue
-                                e_hi = a_lo
-                            # Root of the gap in (e_lo, e_hi]: safeguarded Newton, far side.
-                            lo = e_lo
-                            hi = e_hi
-                            sx = 0.5 * (lo + hi)
-                            root = hi
-                            sg = 1.0 if inside else -1.0
-                            for it in range(100):
-                                xm, vm = _state(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                                pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                omh[:nh_use])
-                                if nh > 0:
-                                    xm -= _ste(ste_a, ste_psi, pa, fbar, sx, False)
-                                    vm -= _ste(ste_a, ste_psi, pa, fbar, sx, True)
-                                gm, grm = _gap(side, xm, vm, ra[j], rb[j], sx, backlash,
-                                               fser, cs, r0s, r1s)
-                                g = sg * gm
-                                gd = sg * grm
-                                if g > 0.0:
-                                    lo = sx
-                                else:
-                                    hi = sx
-                                sn_ = sx - g / gd if gd != 0.0 else 0.5 * (lo + hi)
-                                if not (lo < sn_ < hi):
-                                    sn_ = 0.5 * (lo + hi)
-                                if abs(sn_ - sx) <= 1e-14 * dt or hi - lo <= 1e-14 * dt:
-                                    root = sn_ if lo < sn_ < hi else hi
-                                    break
-                                sx = sn_
-                                root = hi
-                            # The event time must be past the crossing (the gap on the far
-                            # side), so that the pair's new state holds after it.
-                            for it in range(8):
-                                if root >= hi:
-                                    root = hi
-                                    break
-                                xm, vm = _state(root, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                omh[:nh_use])
-                                if nh > 0:
-                                    xm -= _ste(ste_a, ste_psi, pa, fbar, root, False)
-                                gm, grm = _gap(side, xm, 0.0, ra[j], rb[j], root, backlash,
-                                               fser, cs, r0s, r1s)
-                                if sg * gm < 0.0:
-                                    break
-                                root = root + 1e-15 * dt * (4 ** it)
-                            if root < best:
-                                best = root
-                                slot = j
-                                ev_side = side
-                    if slot >= 0:
-                        break
+                        # Gap = side * delta + q0 + q1 s, rate = side * delta' + q1.
+                        q0, q1 = _gap(side, 0.0, 0.0, ra[j], rb[j], 0.0, backlash, fser, cs,
+                                      r0s, r1s)
+                        lo_ = (d_lo if side == 1 else -d_hi) + q0 + min(0.0, q1 * h)
+                        hi_ = (d_hi if side == 1 else -d_lo) + q0 + max(0.0, q1 * h)
+                        rlo = (v_lo if side == 1 else -v_hi) + q1
+                        rhi = (v_hi if side == 1 else -v_lo) + q1
+                        reach = (lo_ <= 0.0) if act[j] == side else (hi_ >= 0.0)
+                        if reach or (rlo <= 0.0 <= rhi):
+                            gcand[j, si] = 1
+                            n_cand += 1
+                best = 1e300
+                slot = -1
+                if n_cand > 0:
+                    best, slot, ev_side = _first_event(
+                        act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1,
+                        hx, hv, px0, pxs, xh_re[:nh_use], xh_im[:nh_use], omh[:nh_use], ste_a,
+                        ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s, dt)
                 if slot < 0:
                     break
                 h = best
@@ -585,7 +635,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         while bound > 1e-17 and n_terms < PIECE_TAYLOR_TERMS:
                             bound *= zmax / (nn + n_terms)
                             n_terms += 1
-                        # phi_5(lambda h) = sum_q tq[q] (h / dt)^q, tq[q] = (lambda dt)^q / (q + 5)!
+                        # phi_5(lambda h) = sum_q tq[q] (h / dt)^q, tq[q] = (lambda dt)^q / (q+5)!
                         th = h / dt
                         prn = pr[nn]
                         pin = pi[nn]
@@ -600,11 +650,40 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                             for i in range(nm):
                                 prn[i] += tr[i] * thq
                                 pin[i] += ti[i] * thq
-                        for jn in range(nn - 1, -1, -1):
-                            for i in range(nm):
-                                pr[jn, i] = zr[i] * pr[jn + 1, i] - zi[i] * pi[jn + 1, i] \
-                                    + ifact[jn]
-                                pi[jn, i] = zr[i] * pi[jn + 1, i] + zi[i] * pr[jn + 1, i]
+                        # Downward recurrence phi_k = z phi_(k+1) + 1/k!, the propagation and the
+                        # quadrature in one straight loop over the modes (vectorises).
+                        b0 = bm[0]
+                        b1 = bm[1]
+                        b2 = bm[2]
+                        b3 = bm[3]
+                        b4 = bm[4]
+                        f4 = ifact[4]
+                        f3 = ifact[3]
+                        f2 = ifact[2]
+                        for i in range(nm):
+                            zr_ = zr[i]
+                            zi_ = zi[i]
+                            qr = prn[i]
+                            qi = pin[i]
+                            ar = qr * b4[i]
+                            ai = qi * b4[i]
+                            qr, qi = zr_ * qr - zi_ * qi + f4, zr_ * qi + zi_ * qr
+                            ar += qr * b3[i]
+                            ai += qi * b3[i]
+                            qr, qi = zr_ * qr - zi_ * qi + f3, zr_ * qi + zi_ * qr
+                            ar += qr * b2[i]
+                            ai += qi * b2[i]
+                            qr, qi = zr_ * qr - zi_ * qi + f2, zr_ * qi + zi_ * qr
+                            ar += qr * b1[i]
+                            ai += qi * b1[i]
+                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+                            ar += qr * b0[i]
+                            ai += qi * b0[i]
+                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+                            ar += qr * er[i] - qi * ei[i]
+                            ai += qr * ei[i] + qi * er[i]
+                            er[i] = ar if abs(ar) >= TINY else 0.0
+                            ei[i] = ai if abs(ai) >= TINY else 0.0
                     else:
                         for i in range(nm):
                             ez = math.exp(zr[i])
@@ -616,18 +695,18 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                                 ai = pi[jn, i]
                                 pr[jn + 1, i] = (ar * zr[i] + ai * zi[i]) / den
                                 pi[jn + 1, i] = (ai * zr[i] - ar * zi[i]) / den
-                    for i in range(nm):
-                        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
-                        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
-                        er[i] = a
-                    for i in range(nm):
-                        ar = er[i]
-                        ai = ei[i]
-                        for mm in range(NN):
-                            ar += pr[mm + 1, i] * bm[mm, i]
-                            ai += pi[mm + 1, i] * bm[mm, i]
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                        for i in range(nm):
+                            a = pr[0, i] * er[i] - pi[0, i] * ei[i]
+                            ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
+                            er[i] = a
+                        for i in range(nm):
+                            ar = er[i]
+                            ai = ei[i]
+                            for mm in range(NN):
+                                ar += pr[mm + 1, i] * bm[mm, i]
+                                ai += pi[mm + 1, i] * bm[mm, i]
+                            er[i] = ar if abs(ar) >= TINY else 0.0
+                            ei[i] = ai if abs(ai) >= TINY else 0.0
             x = xs[nn - 1]
             v = vs[nn - 1]
             if slot >= 0:
