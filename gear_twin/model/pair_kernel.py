@@ -175,7 +175,7 @@ def _sums(act, kk, ra, rb, backlash):
     return kc, r0s, r1s
 
 
-@_inline
+@_jit
 def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
     """
     Set every pair's state from the sign of its gaps at offset s (iterated to a fixed point).
@@ -204,6 +204,48 @@ def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
                 changed = True
         if not changed:
             break
+
+
+@_jit
+def _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei):
+    """Modal update of a piece with large |lambda h| (low internal rate): upward phi_k."""
+    for i in range(zr.size):
+        ez = math.exp(zr[i])
+        pr[0, i] = ez * math.cos(zi[i])
+        pi[0, i] = ez * math.sin(zi[i])
+        den = zr[i] * zr[i] + zi[i] * zi[i]
+        for jn in range(NN):
+            ar = pr[jn, i] - ifact[jn]
+            ai = pi[jn, i]
+            pr[jn + 1, i] = (ar * zr[i] + ai * zi[i]) / den
+            pi[jn + 1, i] = (ai * zr[i] - ar * zi[i]) / den
+    for i in range(zr.size):
+        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
+        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
+        er[i] = a
+        ar = er[i]
+        ai = ei[i]
+        for mm in range(NN):
+            ar += pr[mm + 1, i] * bm[mm, i]
+            ai += pi[mm + 1, i] * bm[mm, i]
+        er[i] = ar if abs(ar) >= TINY else 0.0
+        ei[i] = ai if abs(ai) >= TINY else 0.0
+
+
+@_jit
+def _after_event(act, kk, ra, rb, backlash, cs, de, h, slot, ev_side):
+    """Set the pair states after the event of `slot` on flank `ev_side` at offset h."""
+    leaving = act[slot] == ev_side
+    act[slot] = 0 if leaving else ev_side
+    _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+    if leaving:
+        # A pair leaving one flank may touch the other at once (zero backlash).
+        kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
+        gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], h, backlash, 1.0 + cs * kraw, cs,
+                     r0s, r1s)
+        if gb > 0.0:
+            act[slot] = -ev_side
+            _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
 
 
 @_jit
@@ -685,28 +727,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                             er[i] = ar if abs(ar) >= TINY else 0.0
                             ei[i] = ai if abs(ai) >= TINY else 0.0
                     else:
-                        for i in range(nm):
-                            ez = math.exp(zr[i])
-                            pr[0, i] = ez * math.cos(zi[i])
-                            pi[0, i] = ez * math.sin(zi[i])
-                            den = zr[i] * zr[i] + zi[i] * zi[i]
-                            for jn in range(nn):
-                                ar = pr[jn, i] - ifact[jn]
-                                ai = pi[jn, i]
-                                pr[jn + 1, i] = (ar * zr[i] + ai * zi[i]) / den
-                                pi[jn + 1, i] = (ai * zr[i] - ar * zi[i]) / den
-                        for i in range(nm):
-                            a = pr[0, i] * er[i] - pi[0, i] * ei[i]
-                            ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
-                            er[i] = a
-                        for i in range(nm):
-                            ar = er[i]
-                            ai = ei[i]
-                            for mm in range(NN):
-                                ar += pr[mm + 1, i] * bm[mm, i]
-                                ai += pi[mm + 1, i] * bm[mm, i]
-                            er[i] = ar if abs(ar) >= TINY else 0.0
-                            ei[i] = ai if abs(ai) >= TINY else 0.0
+                        _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
             x = xs[nn - 1]
             v = vs[nn - 1]
             if slot >= 0:
@@ -716,17 +737,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 de = x
                 if nh > 0:
                     de -= _ste(ste_a, ste_psi, pa, fbar, h, False)
-                leaving = act[slot] == ev_side
-                act[slot] = 0 if leaving else ev_side
-                _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
-                if leaving:
-                    # A pair leaving one flank may touch the other at once (zero backlash).
-                    kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
-                    gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], h, backlash,
-                                 1.0 + cs * kraw, cs, r0s, r1s)
-                    if gb > 0.0:
-                        act[slot] = -ev_side
-                        _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+                _after_event(act, kk, ra, rb, backlash, cs, de, h, slot, ev_side)
             elif at_bp:
                 tau = tau_bp
                 lev += 1
