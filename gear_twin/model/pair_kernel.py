@@ -24,6 +24,28 @@ participation of a unit force at pair j's contact position, linear in phase insi
 model refines the table's cells until it is, see dynamics.pair_participation). The modal force
 is smooth inside a piece, so the exponential quadrature of dynamics.py (degree 4 on the Lobatto
 nodes against e^{lambda (h - s)}) applies unchanged, without kinks.
+
+Cost of a piece (what a table-cell crossing adds; bench/dynamics.py). The method and its error
+are those above; only the arithmetic is arranged to be cheap:
+- mesh: e^{A s} at the four inner Lobatto nodes from two sin/cos/exp evaluations (at x1 h and
+  h/2; the others by the double-angle and difference formulas, exact to rounding); full steps
+  take them from a 256-entry cache hashed by cell and touching set and keyed by K (exact
+  match, so a collision only recomputes);
+- event scan: a pair flank is searched only if its gap can reach 0 at a node or its rate
+  changes sign (bounds from the node extrema of delta and delta'); the search itself (Hermite
+  grazing estimate, bisection, safeguarded Newton) is unchanged and out of line, with the
+  classification after an event, so the hot loop stays small (measured: the inlined search made
+  every piece ~2x slower in the mesh part through code size alone);
+- modes: the quadrature's monomial coefficients b_m = h sum_n C[n, m] u_n are formed per
+  touching pair (mode-free) and then mapped to the modes by the participation (p0, slope);
+  phi_5(lambda h) is the Taylor series sum_q tq[q] (h / dt)^q with per-mode coefficients
+  tq[q] = (lambda dt)^q / (q + 5)! precomputed (one real-times-complex multiply-add per term and
+  mode; terms until the remainder bound is 1e-17 of phi_5, as before), phi_4..phi_0 by the
+  stable downward recurrence fused with the propagation and the quadrature in one loop over
+  the modes. The results equal the previous arrangement to rounding (~1e-16 relative).
+What remains per crossing (measured, 20 modes) is the modal piece (~20 ns per mode: the
+Taylor series of ~10-17 terms, the recurrence, the b_m mapping) and the mesh closed form of the
+extra piece; both scale with the cells a step crosses, which the table's k tolerance sets.
 """
 
 import math
