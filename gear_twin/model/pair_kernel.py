@@ -197,6 +197,17 @@ def _sums(act, kk, ra, rb, backlash):
     return kc, r0s, r1s
 
 
+@_inline
+def _flank_gap(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
+               ste_psi, pa, fbar, side, raj, rbj, backlash, fser, cs, r0s, r1s):
+    """Gap of a pair flank and its rate at offset sv of a piece (closed form, STE included)."""
+    xm, vm = _state(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh)
+    if ste_a.size > 0:
+        xm -= _ste(ste_a, ste_psi, pa, fbar, sv, False)
+        vm -= _ste(ste_a, ste_psi, pa, fbar, sv, True)
+    return _gap(side, xm, vm, raj, rbj, sv, backlash, fser, cs, r0s, r1s)
+
+
 @_jit
 def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
     """
@@ -282,7 +293,6 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
     bisection on the gap rate), then locates the root by safeguarded Newton on the closed
     form. Out of line: it runs on a small fraction of the pieces.
     """
-    nh = ste_a.size
     slot = -1
     ev_side = 0
     best = 1e300
@@ -334,28 +344,19 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                     a_hi = s_hi
                     for it in range(60):
                         sm = 0.5 * (a_lo + a_hi)
-                        xm, vm = _state(sm, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                        px0, pxs, xh_re, xh_im,
-                                        omh)
-                        if nh > 0:
-                            xm -= _ste(ste_a, ste_psi, pa, fbar, sm, False)
-                            vm -= _ste(ste_a, ste_psi, pa, fbar, sm, True)
-                        gm, grm = _gap(side, xm, vm, ra[j], rb[j], sm, backlash,
-                                       fser, cs, r0s, r1s)
+                        gm, grm = _flank_gap(sm, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                             pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa,
+                                             fbar, side, ra[j], rb[j], backlash, fser, cs,
+                                             r0s, r1s)
                         if (grm < 0.0) == inside:
                             a_lo = sm
                         else:
                             a_hi = sm
                         if a_hi - a_lo <= 1e-15 * dt:
                             break
-                    xm, vm = _state(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                    px0, pxs, xh_re, xh_im,
-                                    omh)
-                    if nh > 0:
-                        xm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, False)
-                        vm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, True)
-                    gm, grm = _gap(side, xm, vm, ra[j], rb[j], a_lo, backlash,
-                                   fser, cs, r0s, r1s)
+                    gm, grm = _flank_gap(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                         pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                         side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
                     if (gm >= 0.0) if inside else (gm <= 0.0):
                         continue
                     e_hi = a_lo
@@ -366,14 +367,9 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                 root = hi
                 sg = 1.0 if inside else -1.0
                 for it in range(100):
-                    xm, vm = _state(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                    pxs, xh_re, xh_im,
-                                    omh)
-                    if nh > 0:
-                        xm -= _ste(ste_a, ste_psi, pa, fbar, sx, False)
-                        vm -= _ste(ste_a, ste_psi, pa, fbar, sx, True)
-                    gm, grm = _gap(side, xm, vm, ra[j], rb[j], sx, backlash,
-                                   fser, cs, r0s, r1s)
+                    gm, grm = _flank_gap(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                         pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                         side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
                     g = sg * gm
                     gd = sg * grm
                     if g > 0.0:
@@ -394,13 +390,9 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                     if root >= hi:
                         root = hi
                         break
-                    xm, vm = _state(root, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                    px0, pxs, xh_re, xh_im,
-                                    omh)
-                    if nh > 0:
-                        xm -= _ste(ste_a, ste_psi, pa, fbar, root, False)
-                    gm, grm = _gap(side, xm, 0.0, ra[j], rb[j], root, backlash,
-                                   fser, cs, r0s, r1s)
+                    gm, _ = _flank_gap(root, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                       pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                       side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
                     if sg * gm < 0.0:
                         break
                     root = root + 1e-15 * dt * (4 ** it)
