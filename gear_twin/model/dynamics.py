@@ -62,7 +62,7 @@ import math
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS
+from gear_twin.model.pair_kernel import N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -679,7 +679,7 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
             np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nh), np.empty(nh),
             np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
             np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm), state._ecache, state._ckey,
-            t['tq_re'], t['tq_im'], np.zeros((nj + 1, nn)), np.zeros((nj, 2, nn)),
+            t['tq_re'], t['tq_im'], t['tq_n'], np.zeros((nj + 1, nn)), np.zeros((nj, 2, nn)),
             np.zeros((nn, 4)), np.zeros((2, nn)), np.zeros((nj, 2), dtype=np.int8)]
     assert args[PAIR_TORQUE_ARG] is torque and args[PAIR_SPEED_ARG] is speed
     return args
@@ -834,9 +834,20 @@ def _build_pair_tables(model):
     tq[0] = INV_FACTORIAL[LOBATTO.size]
     for q in range(1, PIECE_TAYLOR_TERMS):
         tq[q] = tq[q - 1] * lam * model.dt / (LOBATTO.size + q)
+    # Terms for h / dt up to the end of each bin: until the remainder bound (the next term
+    # relative to the first, at |lambda| max) is 1e-17.
+    zstep = (float(np.max(np.abs(lam))) if nm else 0.0) * model.dt / TQ_BINS
+    tq_n = np.empty(TQ_BINS, dtype=np.int64)
+    for b in range(TQ_BINS):
+        n_terms, bound = 1, 1.0
+        while bound > 1e-17 and n_terms < PIECE_TAYLOR_TERMS:
+            bound *= zstep * (b + 1) / (LOBATTO.size + n_terms)
+            n_terms += 1
+        tq_n[b] = n_terms
     c = np.ascontiguousarray
     return {'cph': c(cph), 'kt': c(table.stiffness), 'r0t': c(r0), 'rst': c(slope),
-            'okt': c(ok), 'p0t': c(p0), 'pst': c(ps), 'tq_re': c(tq.real), 'tq_im': c(tq.imag)}
+            'okt': c(ok), 'p0t': c(p0), 'pst': c(ps), 'tq_re': c(tq.real), 'tq_im': c(tq.imag),
+            'tq_n': tq_n}
 
 
 def _pair_participation_table(model):

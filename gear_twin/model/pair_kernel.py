@@ -58,6 +58,7 @@ GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked
 TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
 MAX_EVENTS = 64               # contact events per step before the step is forced through
 PIECE_TAYLOR_TERMS = 60       # Taylor terms of phi_5 on a piece (the kernel's cap)
+TQ_BINS = 64                  # bins of h / dt for the Taylor term count of a piece
 N_CACHE = 256                 # cached node exponentials of full steps (hashed, keyed by K)
 
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
@@ -131,6 +132,25 @@ def _expm_nodes(k, c, m, h, x1, en):
             en[jn, 1] = e12
             en[jn, 2] = e21
             en[jn, 3] = e22
+
+
+@_inline
+def _cell(cph, n_cells, guess, ph):
+    """Index of the cell holding phase ph: forward from guess, else by bisection."""
+    if 0 <= guess < n_cells and cph[guess] <= ph:
+        g = guess
+        while g + 1 < n_cells and cph[g + 1] <= ph:
+            g += 1
+        return g
+    lo = 0
+    hi = n_cells
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if cph[mid] <= ph:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 @_inline
@@ -410,7 +430,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes, cmat, ifact,
                 st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
                 xs, vs, svals, ra, rb, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
-                ecache, ckey, tq_re, tq_im, fjn, abm, enode, gscan, gcand):
+                ecache, ckey, tq_re, tq_im, tq_n, fjn, abm, enode, gscan, gcand):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
@@ -441,22 +461,15 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
     f_prev = st[4] * rb1inv
     fz_prev = st[5] * z1_2pi
     cycle = st[7]
+    cl = -1
 
     for step in range(n_steps):
         f_cur = torque[step] * rb1inv
         fz_cur = speed[step] * z1_2pi
         fbar = 0.5 * (fz_prev + fz_cur)
         g1 = (f_cur - f_prev) / dt
-        # Cell of the step start.
-        lo_ = 0
-        hi_ = n_cells
-        while hi_ - lo_ > 1:
-            mid = (lo_ + hi_) // 2
-            if cph[mid] <= phi0:
-                lo_ = mid
-            else:
-                hi_ = mid
-        lev = lo_
+        # Cell of the step start (the cell of the last sample, found there).
+        lev = _cell(cph, n_cells, cl, phi0)
         base = 0.0
         tau = 0.0
         n_events = 0
@@ -686,13 +699,10 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         zi[i] = lam_im[i] * h
                     zmax = lam_abs_max * h
                     if zmax <= 1.5:
-                        n_terms = 1
-                        bound = 1.0
-                        while bound > 1e-17 and n_terms < PIECE_TAYLOR_TERMS:
-                            bound *= zmax / (nn + n_terms)
-                            n_terms += 1
-                        # phi_5(lambda h) = sum_q tq[q] (h / dt)^q, tq[q] = (lambda dt)^q / (q+5)!
+                        # phi_5(lambda h) = sum_q tq[q] (h / dt)^q, tq[q] = (lambda dt)^q / (q+5)!;
+                        # the term count of the bin of h / dt (tabulated for its upper end).
                         th = h / dt
+                        n_terms = tq_n[min(int(th * TQ_BINS), TQ_BINS - 1)]
                         prn = pr[nn]
                         pin = pi[nn]
                         for i in range(nm):
@@ -769,15 +779,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
         cycle_out = cycle + wraps
         # The pair set at the sample: the table cell of phi1 (a step ending exactly on a
         # boundary has not crossed it inside the loop).
-        lo_ = 0
-        hi_ = n_cells
-        while hi_ - lo_ > 1:
-            mid = (lo_ + hi_) // 2
-            if cph[mid] <= phi1:
-                lo_ = mid
-            else:
-                hi_ = mid
-        cl = lo_
+        cl = _cell(cph, n_cells, lev if wraps <= base else 0, phi1)
         cc = int(cycle_out) % n_cyc
         d1 = x
         if nh > 0:
