@@ -24,6 +24,28 @@ participation of a unit force at pair j's contact position, linear in phase insi
 model refines the table's cells until it is, see dynamics.pair_participation). The modal force
 is smooth inside a piece, so the exponential quadrature of dynamics.py (degree 4 on the Lobatto
 nodes against e^{lambda (h - s)}) applies unchanged, without kinks.
+
+Cost of a piece (what a table-cell crossing adds; bench/dynamics.py). The method and its error
+are those above; only the arithmetic is arranged to be cheap:
+- mesh: e^{A s} at the four inner Lobatto nodes from two sin/cos/exp evaluations (at x1 h and
+  h/2; the others by the double-angle and difference formulas, exact to rounding); full steps
+  take them from a 256-entry cache hashed by cell and touching set and keyed by K (exact
+  match, so a collision only recomputes);
+- event scan: a pair flank is searched only if its gap can reach 0 at a node or its rate
+  changes sign (bounds from the node extrema of delta and delta'); the search itself (Hermite
+  grazing estimate, bisection, safeguarded Newton) is unchanged and out of line, with the
+  classification after an event, so the hot loop stays small (measured: the inlined search made
+  every piece ~2x slower in the mesh part through code size alone);
+- modes: the quadrature's monomial coefficients b_m = h sum_n C[n, m] u_n are formed per
+  touching pair (mode-free) and then mapped to the modes by the participation (p0, slope);
+  phi_5(lambda h) is the Taylor series sum_q tq[q] (h / dt)^q with per-mode coefficients
+  tq[q] = (lambda dt)^q / (q + 5)! precomputed (one real-times-complex multiply-add per term and
+  mode; terms until the remainder bound is 1e-17 of phi_5, as before), phi_4..phi_0 by the
+  stable downward recurrence fused with the propagation and the quadrature in one loop over
+  the modes. The results equal the previous arrangement to rounding (~1e-16 relative).
+What remains per crossing (measured, 20 modes) is the modal piece (~20 ns per mode: the
+Taylor series of ~10-17 terms, the recurrence, the b_m mapping) and the mesh closed form of the
+extra piece; both scale with the cells a step crosses, which the table's k tolerance sets.
 """
 
 import math
@@ -35,7 +57,9 @@ NN = 5                        # Lobatto nodes per piece (compile-time constant)
 GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
 TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
 MAX_EVENTS = 64               # contact events per step before the step is forced through
-N_CACHE = 8                   # cached node exponentials of full steps, by contact stiffness
+PIECE_TAYLOR_TERMS = 60       # Taylor terms of phi_5 on a piece (the kernel's cap)
+TQ_BINS = 64                  # bins of h / dt for the Taylor term count of a piece
+N_CACHE = 256                 # cached node exponentials of full steps (hashed, keyed by K)
 
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
@@ -59,6 +83,74 @@ def _expm(k, c, m, s):
         sn = s
     ea = math.exp(a * s)
     return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+
+
+@_inline
+def _expm_nodes(k, c, m, h, x1, en):
+    """
+    e^{A s} at the inner Lobatto nodes s = (x1, 1/2, 1 - x1, 1) h into en[1:5] (rows e11..e22).
+
+    Two sine/cosine/exponential evaluations (at x1 h and h / 2) instead of four: the others by
+    the double-angle and difference formulas (underdamped; otherwise each node directly).
+    """
+    a = -0.5 * c / m
+    b2 = k / m - a * a
+    if b2 > 0.0:
+        b = math.sqrt(b2)
+        c1 = math.cos(b * x1 * h)
+        s1 = math.sin(b * x1 * h)
+        c2 = math.cos(0.5 * b * h)
+        s2 = math.sin(0.5 * b * h)
+        c4 = 1.0 - 2.0 * s2 * s2
+        s4 = 2.0 * s2 * c2
+        c3 = c4 * c1 + s4 * s1
+        s3 = s4 * c1 - c4 * s1
+        e1 = math.exp(a * x1 * h)
+        e2 = math.exp(0.5 * a * h)
+        e4 = e2 * e2
+        e3 = e4 / e1
+        ib = 1.0 / b
+        km = k / m
+        for jn in range(1, 5):
+            if jn == 1:
+                cs, sn, ea = c1, s1 * ib, e1
+            elif jn == 2:
+                cs, sn, ea = c2, s2 * ib, e2
+            elif jn == 3:
+                cs, sn, ea = c3, s3 * ib, e3
+            else:
+                cs, sn, ea = c4, s4 * ib, e4
+            en[jn, 0] = ea * (cs - a * sn)
+            en[jn, 1] = ea * sn
+            en[jn, 2] = -ea * km * sn
+            en[jn, 3] = ea * (cs + a * sn)
+    else:
+        for jn in range(1, 5):
+            xi = x1 if jn == 1 else (0.5 if jn == 2 else (1.0 - x1 if jn == 3 else 1.0))
+            e11, e12, e21, e22 = _expm(k, c, m, xi * h)
+            en[jn, 0] = e11
+            en[jn, 1] = e12
+            en[jn, 2] = e21
+            en[jn, 3] = e22
+
+
+@_inline
+def _cell(cph, n_cells, guess, ph):
+    """Index of the cell holding phase ph: forward from guess, else by bisection."""
+    if 0 <= guess < n_cells and cph[guess] <= ph:
+        g = guess
+        while g + 1 < n_cells and cph[g + 1] <= ph:
+            g += 1
+        return g
+    lo = 0
+    hi = n_cells
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if cph[mid] <= ph:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 @_inline
@@ -126,6 +218,17 @@ def _sums(act, kk, ra, rb, backlash):
 
 
 @_inline
+def _flank_gap(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
+               ste_psi, pa, fbar, side, raj, rbj, backlash, fser, cs, r0s, r1s):
+    """Gap of a pair flank and its rate at offset sv of a piece (closed form, STE included)."""
+    xm, vm = _state(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh)
+    if ste_a.size > 0:
+        xm -= _ste(ste_a, ste_psi, pa, fbar, sv, False)
+        vm -= _ste(ste_a, ste_psi, pa, fbar, sv, True)
+    return _gap(side, xm, vm, raj, rbj, sv, backlash, fser, cs, r0s, r1s)
+
+
+@_jit
 def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
     """
     Set every pair's state from the sign of its gaps at offset s (iterated to a fixed point).
@@ -157,11 +260,177 @@ def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
 
 
 @_jit
+def _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei):
+    """Modal update of a piece with large |lambda h| (low internal rate): upward phi_k."""
+    for i in range(zr.size):
+        ez = math.exp(zr[i])
+        pr[0, i] = ez * math.cos(zi[i])
+        pi[0, i] = ez * math.sin(zi[i])
+        den = zr[i] * zr[i] + zi[i] * zi[i]
+        for jn in range(NN):
+            ar = pr[jn, i] - ifact[jn]
+            ai = pi[jn, i]
+            pr[jn + 1, i] = (ar * zr[i] + ai * zi[i]) / den
+            pi[jn + 1, i] = (ai * zr[i] - ar * zi[i]) / den
+    for i in range(zr.size):
+        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
+        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
+        er[i] = a
+        ar = er[i]
+        ai = ei[i]
+        for mm in range(NN):
+            ar += pr[mm + 1, i] * bm[mm, i]
+            ai += pi[mm + 1, i] * bm[mm, i]
+        er[i] = ar if abs(ar) >= TINY else 0.0
+        ei[i] = ai if abs(ai) >= TINY else 0.0
+
+
+@_jit
+def _after_event(act, kk, ra, rb, backlash, cs, de, h, slot, ev_side):
+    """Set the pair states after the event of `slot` on flank `ev_side` at offset h."""
+    leaving = act[slot] == ev_side
+    act[slot] = 0 if leaving else ev_side
+    _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+    if leaving:
+        # A pair leaving one flank may touch the other at once (zero backlash).
+        kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
+        gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], h, backlash, 1.0 + cs * kraw, cs,
+                     r0s, r1s)
+        if gb > 0.0:
+            act[slot] = -ev_side
+            _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+
+
+@_jit
+def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                 pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s,
+                 dt):
+    """
+    Return (offset, slot, side) of the first contact event of the piece (slot -1: none).
+
+    Scans the node intervals of the candidate flanks (gcand) in order for a gap that changes
+    sign at a node or, grazing, at an extremum between two nodes (Hermite estimate, refined by
+    bisection on the gap rate), then locates the root by safeguarded Newton on the closed
+    form. Out of line: it runs on a small fraction of the pieces.
+    """
+    slot = -1
+    ev_side = 0
+    best = 1e300
+    for jn in range(1, NN):
+        s_lo = svals[jn - 1]
+        s_hi = svals[jn]
+        for j in range(nj):
+            for si in range(2):
+                if gcand[j, si] == 0:
+                    continue
+                side = 1 - 2 * si
+                # Gap on this side: > 0 touching. Current: touching iff act == side.
+                inside = act[j] == side
+                ga_, gra = _gap(side, gscan[0, jn - 1], gscan[1, jn - 1], ra[j],
+                                rb[j], s_lo, backlash, fser, cs, r0s, r1s)
+                gb_, grb = _gap(side, gscan[0, jn], gscan[1, jn], ra[j], rb[j],
+                                s_hi, backlash, fser, cs, r0s, r1s)
+                crossed = (gb_ < 0.0) if inside else (gb_ > 0.0)
+                e_lo = s_lo
+                e_hi = s_hi
+                if not crossed:
+                    # Grazing: an extremum of the gap towards 0 between the nodes.
+                    towards = (gra < 0.0 < grb) if inside else (gra > 0.0 > grb)
+                    if not towards:
+                        continue
+                    ds_ = s_hi - s_lo
+                    m0 = gra * ds_
+                    m1 = grb * ds_
+                    qa = 6.0 * ga_ + 3.0 * m0 - 6.0 * gb_ + 3.0 * m1
+                    qb = -6.0 * ga_ - 4.0 * m0 + 6.0 * gb_ - 2.0 * m1
+                    qc = m0
+                    tt = 0.5
+                    if abs(qa) > 1e-300:
+                        disc = max(qb * qb - 4.0 * qa * qc, 0.0)
+                        q1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
+                        q2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
+                        tt = q1 if 0.0 <= q1 <= 1.0 else q2
+                    elif qb != 0.0:
+                        tt = -qc / qb
+                    tt = min(max(tt, 0.0), 1.0)
+                    ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * ga_
+                           + (tt ** 3 - 2 * tt ** 2 + tt) * m0
+                           + (-2 * tt ** 3 + 3 * tt ** 2) * gb_
+                           + (tt ** 3 - tt ** 2) * m1)
+                    if (ext > GRAZE) if inside else (ext < -GRAZE):
+                        continue
+                    # Refine the extremum by bisection on the gap rate.
+                    a_lo = s_lo
+                    a_hi = s_hi
+                    for it in range(60):
+                        sm = 0.5 * (a_lo + a_hi)
+                        gm, grm = _flank_gap(sm, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                             pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa,
+                                             fbar, side, ra[j], rb[j], backlash, fser, cs,
+                                             r0s, r1s)
+                        if (grm < 0.0) == inside:
+                            a_lo = sm
+                        else:
+                            a_hi = sm
+                        if a_hi - a_lo <= 1e-15 * dt:
+                            break
+                    gm, grm = _flank_gap(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                         pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                         side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
+                    if (gm >= 0.0) if inside else (gm <= 0.0):
+                        continue
+                    e_hi = a_lo
+                # Root of the gap in (e_lo, e_hi]: safeguarded Newton, far side.
+                lo = e_lo
+                hi = e_hi
+                sx = 0.5 * (lo + hi)
+                root = hi
+                sg = 1.0 if inside else -1.0
+                for it in range(100):
+                    gm, grm = _flank_gap(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                         pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                         side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
+                    g = sg * gm
+                    gd = sg * grm
+                    if g > 0.0:
+                        lo = sx
+                    else:
+                        hi = sx
+                    sn_ = sx - g / gd if gd != 0.0 else 0.5 * (lo + hi)
+                    if not (lo < sn_ < hi):
+                        sn_ = 0.5 * (lo + hi)
+                    if abs(sn_ - sx) <= 1e-14 * dt or hi - lo <= 1e-14 * dt:
+                        root = sn_ if lo < sn_ < hi else hi
+                        break
+                    sx = sn_
+                    root = hi
+                # The event time must be past the crossing (the gap on the far
+                # side), so that the pair's new state holds after it.
+                for it in range(8):
+                    if root >= hi:
+                        root = hi
+                        break
+                    gm, _ = _flank_gap(root, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
+                                       pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                       side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
+                    if sg * gm < 0.0:
+                        break
+                    root = root + 1e-15 * dt * (4 ** it)
+                if root < best:
+                    best = root
+                    slot = j
+                    ev_side = side
+        if slot >= 0:
+            break
+    return best, slot, ev_side
+
+
+@_jit
 def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, ste_a, ste_psi,
                 lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes, cmat, ifact,
                 st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
                 xs, vs, svals, ra, rb, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
-                ecache, ckey):
+                ecache, ckey, tq_re, tq_im, tq_n, fjn, abm, enode, gscan, gcand):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
@@ -183,10 +452,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
     lam_abs_max = 0.0
     for i in range(nm):
         lam_abs_max = max(lam_abs_max, math.hypot(lam_re[i], lam_im[i]))
-    n_cached = 0
-    for i in range(ckey.size):
-        if ckey[i] > 0.0:
-            n_cached += 1
+    n_cache = ckey.size
 
     t = st[0]
     phi0 = st[1]
@@ -195,22 +461,15 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
     f_prev = st[4] * rb1inv
     fz_prev = st[5] * z1_2pi
     cycle = st[7]
+    cl = -1
 
     for step in range(n_steps):
         f_cur = torque[step] * rb1inv
         fz_cur = speed[step] * z1_2pi
         fbar = 0.5 * (fz_prev + fz_cur)
         g1 = (f_cur - f_prev) / dt
-        # Cell of the step start.
-        lo_ = 0
-        hi_ = n_cells
-        while hi_ - lo_ > 1:
-            mid = (lo_ + hi_) // 2
-            if cph[mid] <= phi0:
-                lo_ = mid
-            else:
-                hi_ = mid
-        lev = lo_
+        # Cell of the step start (the cell of the last sample, found there).
+        lev = _cell(cph, n_cells, cl, phi0)
         base = 0.0
         tau = 0.0
         n_events = 0
@@ -290,29 +549,27 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 xs[0] = x
                 vs[0] = v
                 svals[0] = 0.0
-                ci = -1
-                if full and not free and nh_use == 0:
-                    for i in range(n_cached):
-                        if ckey[i] == kc:
-                            ci = i
-                            break
-                    if ci < 0 and n_cached < ckey.size:
-                        ci = n_cached
-                        ckey[ci] = kc
-                        n_cached += 1
-                        for jn in range(1, nn):
-                            e11, e12, e21, e22 = _expm(kc, c, m, nodes[jn] * dt)
-                            ecache[ci, jn, 0] = e11
-                            ecache[ci, jn, 1] = e12
-                            ecache[ci, jn, 2] = e21
-                            ecache[ci, jn, 3] = e22
+                # Node exponentials: of a full step from the cache (hashed by cell and touching
+                # set, keyed by the contact stiffness), of a piece from two sin/cos/exp.
+                ec = enode
+                if not free and nh_use == 0:
+                    if full:
+                        hk = lev * 97 + cc * 7919
+                        for j in range(nj):
+                            if act[j] != 0:
+                                hk += 1 << (j % 16)
+                        ec = ecache[hk % n_cache]
+                        if ckey[hk % n_cache] != kc:
+                            ckey[hk % n_cache] = kc
+                            _expm_nodes(kc, c, m, dt, nodes[1], ec)
+                    else:
+                        _expm_nodes(kc, c, m, h, nodes[1], ec)
                 for jn in range(1, nn):
                     s = nodes[jn] * h
                     svals[jn] = s
-                    if ci >= 0:
-                        xs[jn] = (ecache[ci, jn, 0] * hx + ecache[ci, jn, 1] * hv + px0
-                                  + pxs * s)
-                        vs[jn] = ecache[ci, jn, 2] * hx + ecache[ci, jn, 3] * hv + pxs
+                    if not free and nh_use == 0:
+                        xs[jn] = ec[jn, 0] * hx + ec[jn, 1] * hv + px0 + pxs * s
+                        vs[jn] = ec[jn, 2] * hx + ec[jn, 3] * hv + pxs
                     else:
                         xs[jn], vs[jn] = _state(s, free, kc, ca, m, x, v, fa, g1, hx, hv,
                                                 px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
@@ -320,142 +577,49 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 if attempt == 1 or n_events >= MAX_EVENTS:
                     break
                 # Scan the node intervals in order for a pair whose gap changes sign (at a
-                # node or, grazing, at an extremum between two nodes).
-                best = 1e300
-                for jn in range(1, nn):
-                    s_lo = svals[jn - 1]
-                    s_hi = svals[jn]
-                    dl = xs[jn - 1]
-                    vl = vs[jn - 1]
-                    dh = xs[jn]
-                    vh = vs[jn]
+                # node or, grazing, at an extremum between two nodes). First every gap and
+                # rate: a flank can have an event only if its gap can reach 0 at a node or its
+                # rate changes sign (bounds from the node extrema of delta and delta').
+                for jn in range(nn):
+                    dl = xs[jn]
+                    vl = vs[jn]
                     if nh > 0:
-                        dl -= _ste(ste_a, ste_psi, pa, fbar, s_lo, False)
-                        vl -= _ste(ste_a, ste_psi, pa, fbar, s_lo, True)
-                        dh -= _ste(ste_a, ste_psi, pa, fbar, s_hi, False)
-                        vh -= _ste(ste_a, ste_psi, pa, fbar, s_hi, True)
-                    for j in range(nj):
-                        if ra[j] == math.inf:
+                        dl -= _ste(ste_a, ste_psi, pa, fbar, svals[jn], False)
+                        vl -= _ste(ste_a, ste_psi, pa, fbar, svals[jn], True)
+                    gscan[0, jn] = dl
+                    gscan[1, jn] = vl
+                d_lo = d_hi = gscan[0, 0]
+                v_lo = v_hi = gscan[1, 0]
+                for jn in range(1, nn):
+                    d_lo = min(d_lo, gscan[0, jn])
+                    d_hi = max(d_hi, gscan[0, jn])
+                    v_lo = min(v_lo, gscan[1, jn])
+                    v_hi = max(v_hi, gscan[1, jn])
+                n_cand = 0
+                for j in range(nj):
+                    for si in range(2):
+                        side = 1 - 2 * si
+                        gcand[j, si] = 0
+                        if ra[j] == math.inf or act[j] == -side:
                             continue
-                        for side in (1, -1):
-                            if act[j] == -side:
-                                continue
-                            # Gap on this side: > 0 touching. Current: touching iff act == side.
-                            inside = act[j] == side
-                            ga_, gra = _gap(side, dl, vl, ra[j], rb[j], s_lo, backlash,
-                                            fser, cs, r0s, r1s)
-                            gb_, grb = _gap(side, dh, vh, ra[j], rb[j], s_hi, backlash,
-                                            fser, cs, r0s, r1s)
-                            crossed = (gb_ < 0.0) if inside else (gb_ > 0.0)
-                            e_lo = s_lo
-                            e_hi = s_hi
-                            if not crossed:
-                                # Grazing: an extremum of the gap towards 0 between the nodes.
-                                towards = (gra < 0.0 < grb) if inside else (gra > 0.0 > grb)
-                                if not towards:
-                                    continue
-                                ds_ = s_hi - s_lo
-                                m0 = gra * ds_
-                                m1 = grb * ds_
-                                qa = 6.0 * ga_ + 3.0 * m0 - 6.0 * gb_ + 3.0 * m1
-                                qb = -6.0 * ga_ - 4.0 * m0 + 6.0 * gb_ - 2.0 * m1
-                                qc = m0
-                                tt = 0.5
-                                if abs(qa) > 1e-300:
-                                    disc = max(qb * qb - 4.0 * qa * qc, 0.0)
-                                    q1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
-                                    q2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
-                                    tt = q1 if 0.0 <= q1 <= 1.0 else q2
-                                elif qb != 0.0:
-                                    tt = -qc / qb
-                                tt = min(max(tt, 0.0), 1.0)
-                                ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * ga_
-                                       + (tt ** 3 - 2 * tt ** 2 + tt) * m0
-                                       + (-2 * tt ** 3 + 3 * tt ** 2) * gb_
-                                       + (tt ** 3 - tt ** 2) * m1)
-                                if (ext > GRAZE) if inside else (ext < -GRAZE):
-                                    continue
-                                # Refine the extremum by bisection on the gap rate.
-                                a_lo = s_lo
-                                a_hi = s_hi
-                                for it in range(60):
-                                    sm = 0.5 * (a_lo + a_hi)
-                                    xm, vm = _state(sm, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                                    px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                    omh[:nh_use])
-                                    if nh > 0:
-                                        xm -= _ste(ste_a, ste_psi, pa, fbar, sm, False)
-                                        vm -= _ste(ste_a, ste_psi, pa, fbar, sm, True)
-                                    gm, grm = _gap(side, xm, vm, ra[j], rb[j], sm, backlash,
-                                                   fser, cs, r0s, r1s)
-                                    if (grm < 0.0) == inside:
-                                        a_lo = sm
-                                    else:
-                                        a_hi = sm
-                                    if a_hi - a_lo <= 1e-15 * dt:
-                                        break
-                                xm, vm = _state(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                omh[:nh_use])
-                                if nh > 0:
-                                    xm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, False)
-                                    vm -= _ste(ste_a, ste_psi, pa, fbar, a_lo, True)
-                                gm, grm = _gap(side, xm, vm, ra[j], rb[j], a_lo, backlash,
-                                               fser, cs, r0s, r1s)
-                                if (gm >= 0.0) if inside else (gm <= 0.0):
-                                    continue
-                                e_hi = a_lo
-                            # Root of the gap in (e_lo, e_hi]: safeguarded Newton, far side.
-                            lo = e_lo
-                            hi = e_hi
-                            sx = 0.5 * (lo + hi)
-                            root = hi
-                            sg = 1.0 if inside else -1.0
-                            for it in range(100):
-                                xm, vm = _state(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                                pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                omh[:nh_use])
-                                if nh > 0:
-                                    xm -= _ste(ste_a, ste_psi, pa, fbar, sx, False)
-                                    vm -= _ste(ste_a, ste_psi, pa, fbar, sx, True)
-                                gm, grm = _gap(side, xm, vm, ra[j], rb[j], sx, backlash,
-                                               fser, cs, r0s, r1s)
-                                g = sg * gm
-                                gd = sg * grm
-                                if g > 0.0:
-                                    lo = sx
-                                else:
-                                    hi = sx
-                                sn_ = sx - g / gd if gd != 0.0 else 0.5 * (lo + hi)
-                                if not (lo < sn_ < hi):
-                                    sn_ = 0.5 * (lo + hi)
-                                if abs(sn_ - sx) <= 1e-14 * dt or hi - lo <= 1e-14 * dt:
-                                    root = sn_ if lo < sn_ < hi else hi
-                                    break
-                                sx = sn_
-                                root = hi
-                            # The event time must be past the crossing (the gap on the far
-                            # side), so that the pair's new state holds after it.
-                            for it in range(8):
-                                if root >= hi:
-                                    root = hi
-                                    break
-                                xm, vm = _state(root, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
-                                                omh[:nh_use])
-                                if nh > 0:
-                                    xm -= _ste(ste_a, ste_psi, pa, fbar, root, False)
-                                gm, grm = _gap(side, xm, 0.0, ra[j], rb[j], root, backlash,
-                                               fser, cs, r0s, r1s)
-                                if sg * gm < 0.0:
-                                    break
-                                root = root + 1e-15 * dt * (4 ** it)
-                            if root < best:
-                                best = root
-                                slot = j
-                                ev_side = side
-                    if slot >= 0:
-                        break
+                        # Gap = side * delta + q0 + q1 s, rate = side * delta' + q1.
+                        q0, q1 = _gap(side, 0.0, 0.0, ra[j], rb[j], 0.0, backlash, fser, cs,
+                                      r0s, r1s)
+                        lo_ = (d_lo if side == 1 else -d_hi) + q0 + min(0.0, q1 * h)
+                        hi_ = (d_hi if side == 1 else -d_lo) + q0 + max(0.0, q1 * h)
+                        rlo = (v_lo if side == 1 else -v_hi) + q1
+                        rhi = (v_hi if side == 1 else -v_lo) + q1
+                        reach = (lo_ <= 0.0) if act[j] == side else (hi_ >= 0.0)
+                        if reach or (rlo <= 0.0 <= rhi):
+                            gcand[j, si] = 1
+                            n_cand += 1
+                best = 1e300
+                slot = -1
+                if n_cand > 0:
+                    best, slot, ev_side = _first_event(
+                        act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1,
+                        hx, hv, px0, pxs, xh_re[:nh_use], xh_im[:nh_use], omh[:nh_use], ste_a,
+                        ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s, dt)
                 if slot < 0:
                     break
                 h = best
@@ -463,6 +627,8 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 full = False
             # Mesh force of each pair at the nodes, and the modal oscillators over the piece.
             if nm > 0:
+                # Force of each touching pair at the nodes (fjn[j]) and the phase since the
+                # cell start (fjn[nj]); the modal force is sum_j (p0_j + ps_j w) F_j.
                 for jn in range(nn):
                     s = svals[jn]
                     dj = xs[jn]
@@ -471,22 +637,27 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                     damp_share = c * vs[jn] / kraw if not free else 0.0
                     # Pair deflection behind the series compliance.
                     dj = (dj + cs * (r0s + r1s * s)) / fser
-                    wph = w0 + fbar * s
-                    uj = uu[jn]
-                    for i in range(nm):
-                        uj[i] = 0.0
+                    fjn[nj, jn] = w0 + fbar * s
                     for j in range(nj):
-                        if act[j] == 0:
-                            continue
                         if act[j] == 1:
-                            fj = kk[j] * (dj - ra[j] - rb[j] * s + damp_share)
-                        else:
-                            fj = kk[j] * (dj + backlash + ra[j] + rb[j] * s + damp_share)
-                        p0 = p0t[j, lev]
-                        ps = pst[j, lev]
-                        for i in range(nm):
-                            uj[i] += fj * (p0[i] + ps[i] * wph)
+                            fjn[j, jn] = kk[j] * (dj - ra[j] - rb[j] * s + damp_share)
+                        elif act[j] == -1:
+                            fjn[j, jn] = kk[j] * (dj + backlash + ra[j] + rb[j] * s
+                                                  + damp_share)
                 if full:
+                    for jn in range(nn):
+                        uj = uu[jn]
+                        wph = fjn[nj, jn]
+                        for i in range(nm):
+                            uj[i] = 0.0
+                        for j in range(nj):
+                            if act[j] == 0:
+                                continue
+                            fj = fjn[j, jn]
+                            p0 = p0t[j, lev]
+                            ps = pst[j, lev]
+                            for i in range(nm):
+                                uj[i] += fj * (p0[i] + ps[i] * wph)
                     for i in range(nm):
                         ar = edr[i] * er[i] - edi[i] * ei[i]
                         ai = edr[i] * ei[i] + edi[i] * er[i]
@@ -496,63 +667,91 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         er[i] = ar if abs(ar) >= TINY else 0.0
                         ei[i] = ai if abs(ai) >= TINY else 0.0
                 else:
-                    for mm in range(NN):
-                        for i in range(nm):
-                            acc_b = 0.0
+                    # Monomial coefficients b_m of the modal force (sum_n C[n, m] u_n h),
+                    # formed per touching pair (mode-free) and then per mode.
+                    for j in range(nj):
+                        if act[j] == 0:
+                            continue
+                        for mm in range(NN):
+                            sa = 0.0
+                            sb = 0.0
                             for jn in range(NN):
-                                acc_b += cmat[jn, mm] * uu[jn, i]
-                            bm[mm, i] = acc_b * h
+                                cf = cmat[jn, mm] * fjn[j, jn]
+                                sa += cf
+                                sb += cf * fjn[nj, jn]
+                            abm[j, 0, mm] = sa * h
+                            abm[j, 1, mm] = sb * h
+                    for mm in range(NN):
+                        bmm = bm[mm]
+                        for i in range(nm):
+                            bmm[i] = 0.0
+                        for j in range(nj):
+                            if act[j] == 0:
+                                continue
+                            a_ = abm[j, 0, mm]
+                            b_ = abm[j, 1, mm]
+                            p0 = p0t[j, lev]
+                            ps = pst[j, lev]
+                            for i in range(nm):
+                                bmm[i] += p0[i] * a_ + ps[i] * b_
                     for i in range(nm):
                         zr[i] = lam_re[i] * h
                         zi[i] = lam_im[i] * h
                     zmax = lam_abs_max * h
                     if zmax <= 1.5:
-                        n_terms = 1
-                        bound = 1.0
-                        while bound > 1e-17 and n_terms < 60:
-                            bound *= zmax / (nn + n_terms)
-                            n_terms += 1
+                        # phi_5(lambda h) = sum_q tq[q] (h / dt)^q, tq[q] = (lambda dt)^q / (q+5)!;
+                        # the term count of the bin of h / dt (tabulated for its upper end).
+                        th = h / dt
+                        n_terms = tq_n[min(int(th * TQ_BINS), TQ_BINS - 1)]
+                        prn = pr[nn]
+                        pin = pi[nn]
                         for i in range(nm):
-                            pr[nn, i] = ifact[nn]
-                            pi[nn, i] = 0.0
-                            pr[0, i] = ifact[nn]
-                            pi[0, i] = 0.0
+                            prn[i] = tq_re[0, i]
+                            pin[i] = 0.0
+                        thq = 1.0
                         for q in range(1, n_terms):
-                            rr = 1.0 / (nn + q)
+                            thq *= th
+                            tr = tq_re[q]
+                            ti = tq_im[q]
                             for i in range(nm):
-                                a = (pr[0, i] * zr[i] - pi[0, i] * zi[i]) * rr
-                                pi[0, i] = (pr[0, i] * zi[i] + pi[0, i] * zr[i]) * rr
-                                pr[0, i] = a
-                                pr[nn, i] += a
-                                pi[nn, i] += pi[0, i]
-                        for jn in range(nn - 1, -1, -1):
-                            for i in range(nm):
-                                pr[jn, i] = zr[i] * pr[jn + 1, i] - zi[i] * pi[jn + 1, i] \
-                                    + ifact[jn]
-                                pi[jn, i] = zr[i] * pi[jn + 1, i] + zi[i] * pr[jn + 1, i]
-                    else:
+                                prn[i] += tr[i] * thq
+                                pin[i] += ti[i] * thq
+                        # Downward recurrence phi_k = z phi_(k+1) + 1/k!, the propagation and the
+                        # quadrature in one straight loop over the modes (vectorises).
+                        b0 = bm[0]
+                        b1 = bm[1]
+                        b2 = bm[2]
+                        b3 = bm[3]
+                        b4 = bm[4]
+                        f4 = ifact[4]
+                        f3 = ifact[3]
+                        f2 = ifact[2]
                         for i in range(nm):
-                            ez = math.exp(zr[i])
-                            pr[0, i] = ez * math.cos(zi[i])
-                            pi[0, i] = ez * math.sin(zi[i])
-                            den = zr[i] * zr[i] + zi[i] * zi[i]
-                            for jn in range(nn):
-                                ar = pr[jn, i] - ifact[jn]
-                                ai = pi[jn, i]
-                                pr[jn + 1, i] = (ar * zr[i] + ai * zi[i]) / den
-                                pi[jn + 1, i] = (ai * zr[i] - ar * zi[i]) / den
-                    for i in range(nm):
-                        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
-                        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
-                        er[i] = a
-                    for i in range(nm):
-                        ar = er[i]
-                        ai = ei[i]
-                        for mm in range(NN):
-                            ar += pr[mm + 1, i] * bm[mm, i]
-                            ai += pi[mm + 1, i] * bm[mm, i]
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                            zr_ = zr[i]
+                            zi_ = zi[i]
+                            qr = prn[i]
+                            qi = pin[i]
+                            ar = qr * b4[i]
+                            ai = qi * b4[i]
+                            qr, qi = zr_ * qr - zi_ * qi + f4, zr_ * qi + zi_ * qr
+                            ar += qr * b3[i]
+                            ai += qi * b3[i]
+                            qr, qi = zr_ * qr - zi_ * qi + f3, zr_ * qi + zi_ * qr
+                            ar += qr * b2[i]
+                            ai += qi * b2[i]
+                            qr, qi = zr_ * qr - zi_ * qi + f2, zr_ * qi + zi_ * qr
+                            ar += qr * b1[i]
+                            ai += qi * b1[i]
+                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+                            ar += qr * b0[i]
+                            ai += qi * b0[i]
+                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+                            ar += qr * er[i] - qi * ei[i]
+                            ai += qr * ei[i] + qi * er[i]
+                            er[i] = ar if abs(ar) >= TINY else 0.0
+                            ei[i] = ai if abs(ai) >= TINY else 0.0
+                    else:
+                        _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
             x = xs[nn - 1]
             v = vs[nn - 1]
             if slot >= 0:
@@ -562,17 +761,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 de = x
                 if nh > 0:
                     de -= _ste(ste_a, ste_psi, pa, fbar, h, False)
-                leaving = act[slot] == ev_side
-                act[slot] = 0 if leaving else ev_side
-                _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
-                if leaving:
-                    # A pair leaving one flank may touch the other at once (zero backlash).
-                    kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
-                    gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], h, backlash,
-                                 1.0 + cs * kraw, cs, r0s, r1s)
-                    if gb > 0.0:
-                        act[slot] = -ev_side
-                        _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+                _after_event(act, kk, ra, rb, backlash, cs, de, h, slot, ev_side)
             elif at_bp:
                 tau = tau_bp
                 lev += 1
@@ -590,15 +779,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
         cycle_out = cycle + wraps
         # The pair set at the sample: the table cell of phi1 (a step ending exactly on a
         # boundary has not crossed it inside the loop).
-        lo_ = 0
-        hi_ = n_cells
-        while hi_ - lo_ > 1:
-            mid = (lo_ + hi_) // 2
-            if cph[mid] <= phi1:
-                lo_ = mid
-            else:
-                hi_ = mid
-        cl = lo_
+        cl = _cell(cph, n_cells, lev if wraps <= base else 0, phi1)
         cc = int(cycle_out) % n_cyc
         d1 = x
         if nh > 0:
