@@ -159,3 +159,37 @@ def test_every_dropped_sample_of_a_regular_stream_is_counted(n, drops, period_us
     assert sync.torque.lost_estimated == len(drops)
     runs = sum(1 for d in drops if d - 1 not in drops)
     assert sync.torque.holes == runs
+
+
+@pytest.mark.parametrize('keep', [0.5, 0.25, 0.15])
+def test_heavy_loss_keeps_the_period_and_counts_every_lost_sample(keep):
+    """
+    A queue overflow (a best-effort burst): after 20 whole samples only a fraction arrives.
+
+    Fewer than a quarter of the intervals are one period then, so the lower quartile of the
+    intervals alone would double the period and count only part of the loss; the period stays
+    while intervals of it are still seen.
+    """
+    cfg = InputConfig(rate=50000.0, stale_timeout=3600.0, max_future=0.0, max_gap=10.0)
+    sync = InputSync(cfg, *limits_from_gearset(GS))
+    rng = np.random.default_rng(11)
+    n = 3000
+    kept = [k for k in range(n) if k < 20 or k == n - 1 or rng.random() < keep]
+    for k in kept:
+        sync.torque.push(k * 1_000_000, 50.0, 0.0)
+    assert sync.torque.period_ns == pytest.approx(1e6)
+    assert sync.torque.accepted + sync.torque.lost_estimated == n
+
+
+def test_a_rate_change_still_moves_the_period():
+    """1 kHz, then 500 Hz: the period follows once no 1 ms interval is left in the history."""
+    cfg = InputConfig(rate=50000.0, stale_timeout=3600.0, max_future=0.0, max_gap=10.0)
+    sync = InputSync(cfg, *limits_from_gearset(GS))
+    stamps = ([k * 1_000_000 for k in range(200)]
+              + [199_000_000 + k * 2_000_000 for k in range(1, 401)])
+    for t in stamps:
+        sync.torque.push(t, 50.0, 0.0)
+    assert sync.torque.period_ns == pytest.approx(2e6)
+    # the 2 ms intervals counted as one lost sample each until the 1 ms ones left the history
+    # of 64 intervals (61 of 64 must be 2 ms), re-estimated every 16: at most 64 + 16
+    assert 0 < sync.torque.lost_estimated <= 80

@@ -35,7 +35,10 @@ within ``burst_window`` s of wall time), ``gap`` (accepted samples more than ``m
 
 Holes (samples lost in transport, never received). Each stream learns its nominal period from the
 stamps themselves: the lower quartile of its last :data:`PERIOD_HISTORY` stamp intervals (robust
-to holes and to bursts of late arrivals: the stamps are the sender's). An accepted sample more
+to holes and to bursts of late arrivals: the stamps are the sender's); a quartile beyond
+``hole_periods`` x the current period replaces it only when fewer than 1 in 20 of those
+intervals are still one current period long (heavy loss keeps the period, a rate change does
+not). An accepted sample more
 than ``hole_periods`` nominal periods after the previous one closes a hole of
 ``round(interval / period) - 1`` samples, counted in ``lost_estimated`` (the first estimate,
 after :data:`PERIOD_MIN_INTERVALS` intervals, also counts the holes among those). The hole's
@@ -78,6 +81,7 @@ PERIOD_HISTORY = 64
 #: Intervals needed before the first period estimate (and hole detection).
 PERIOD_MIN_INTERVALS = 8
 _PERIOD_EVERY = 16           # re-estimate the period after this many new intervals
+PERIOD_MATCH = 0.05           # an interval within 5 % of the period is one period
 _MAX_HOLES = 4096            # hole spans kept per stream (the oldest are dropped)
 
 
@@ -287,7 +291,16 @@ class StampedStream:
     def _estimate_period(self):
         self._new_intervals = 0
         a = sorted(self._intervals)
-        self.period_ns = float(a[(len(a) - 1) // 4])
+        q = float(a[(len(a) - 1) // 4])
+        p = self.period_ns
+        if p is not None and q > self.config.hole_periods * p:
+            # Heavy loss (e.g. a best-effort queue overflow) leaves fewer than a quarter of the
+            # intervals at one period: the quartile is then a multiple of it. The period only
+            # grows once intervals of the current one are no longer seen (a rate change).
+            same = sum(1 for d in a if abs(d - p) <= PERIOD_MATCH * p)
+            if same >= max(2, len(a) // 20):
+                return
+        self.period_ns = q
 
     def _hole(self, prev_ns, d):
         period = self.period_ns
