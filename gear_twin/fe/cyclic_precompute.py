@@ -156,7 +156,7 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         vm_all.append(vmg)
         offset += verts.size
     t4 = time.perf_counter()
-    curve, contact, contact_load = static.rated_mesh_stiffness_curve(
+    curve, contact_load = static.rated_mesh_stiffness_curve(
         gearset, geom, parts['pinion'][0].mesh.s_grid, compliance, cross)
     sectors = {}
     ring_nodes = ring_elements = 0
@@ -195,7 +195,7 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         'residual_mass': max(sectors[n]['residual_mass'] for n in GEARS),
         'residual_stiffness': max(sectors[n]['residual_stiffness'] for n in GEARS),
         'residual_equation': max(sectors[n]['residual_equation'] for n in GEARS),
-        'contact_compliance_rated': contact, 'mesh_stiffness_load': contact_load,
+        'mesh_stiffness_load': contact_load,
         'mesh_stiffness_mean': curve.mean, 'volume': volume,
         'mass': mass, **per_gear, 'nodal_diameter': nd, 'wave': wave, 'sectors': sectors,
         # what the viewer reads (placement of the pair, reference contact), as the full path

@@ -134,7 +134,7 @@ def build_basis(gearset, preset='medium', order=2, n_modes=None, solver='pardiso
         prog.start('stresses')
         f_unit = static.unit_load_vectors(mesh)                        # (3n, 2, S)
         participation = np.einsum('dn,dgs->nsg', shapes, f_unit)
-        curve, contact, contact_load = static.rated_mesh_stiffness_curve(
+        curve, contact_load = static.rated_mesh_stiffness_curve(
             gearset, geom, unit.s_grid, unit.compliance, unit.cross)
         root_modes = static.modal_root_stress(mesh, mat, shapes, unit.root_node,
                                               unit.root_direction)
@@ -151,8 +151,7 @@ def build_basis(gearset, preset='medium', order=2, n_modes=None, solver='pardiso
             'surface_triangles': int(tri.shape[0]), 'n_modes': n_modes,
             'n_contact': int(mesh.s_grid.size), 'solver': res.solver, 'eigen_method': method,
             'residual_mass': res.residual_mass, 'residual_stiffness': res.residual_stiffness,
-            'residual_equation': res.residual_equation, 'contact_compliance_rated': contact,
-            'mesh_stiffness_load': contact_load,
+            'residual_equation': res.residual_equation, 'mesh_stiffness_load': contact_load,
             'mesh_stiffness_mean': curve.mean, 'volume': float(np.sum(vols)),
             'mass': total_mass, 'volume_pinion': body_volume[0], 'volume_wheel': body_volume[1],
             'mass_pinion': gearset.material.density * body_volume[0],

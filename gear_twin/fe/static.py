@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 from gear_twin.fe.assembly import (element_order, max_principal, nodal_stress, shape_functions,
                                    von_mises)
+from gear_twin.model.tooth_contact import CONTACT_LOAD_FLOOR, LineContact, rated_normal_force
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
@@ -147,7 +148,8 @@ def mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact,
 
 
 def loaded_mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact, contact,
-                                load, n_phase=200, floor=0.05, tol=1e-12, max_iter=100):
+                                load, n_phase=200, floor=CONTACT_LOAD_FLOOR, tol=1e-12,
+                                max_iter=100):
     """
     Mesh stiffness curve at a load, with a load-dependent contact compliance (a fixed point).
 
@@ -186,16 +188,13 @@ def rated_mesh_stiffness_curve(gearset, geom, s_grid, compliance, cross):
     ``tabulated`` stiffness model and ``ltca`` share one FE compliance and one contact law.
     The curve is that of the rated load of the config the basis is computed from (the FE hash
     leaves the rating out, so a basis serves every rating; the ``ltca`` model re-solves at the
-    gear set's own load). Returns (curve, mean contact compliance over the grid at the rated
-    load (m/N), the rated normal force (N)).
+    gear set's own load). Returns (curve, the rated normal force (N)).
     """
-    from gear_twin.model.tooth_contact import LineContact, rated_normal_force
-    contact = LineContact.of(gearset, geom)
     load = rated_normal_force(gearset, geom)
     curve = loaded_mesh_stiffness_curve(s_grid, compliance, cross, geom.base_pitch,
-                                        geom.path_of_contact, contact.compliance, load)
-    return (curve, float(np.mean(contact.compliance(np.asarray(s_grid, dtype=float), load))),
-            float(load))
+                                        geom.path_of_contact,
+                                        LineContact.of(gearset, geom).compliance, load)
+    return curve, float(load)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -45,7 +45,7 @@ the contact term linearised at each pair's load at the table's design torque.
 All SI (m, N, rad). No ROS imports.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import itertools
 import math
 
@@ -825,7 +825,6 @@ def relief_chart(gearset, amounts, basis=None, load=None, n_phase=200, which='bo
 
     load default: the rated F_bn. Returns an (n,) array beside ``amounts``.
     """
-    from dataclasses import replace
     geom = pair_geometry(gearset)
     comp = pair_compliance(gearset, basis, geom)
     load = rated_normal_force(gearset, geom) if load is None else float(load)
@@ -916,7 +915,6 @@ def _interp_error(values, lo, hi):
 
 def _without_deviations(gearset):
     """Return the gear set with quality pattern 'none' on both gears (no ISO 1328 deviations)."""
-    from dataclasses import replace
     out = gearset
     for name in GEARS:
         g = getattr(out, name)

@@ -38,10 +38,10 @@ stamps themselves: the lower quartile of its last :data:`PERIOD_HISTORY` stamp i
 to holes and to bursts of late arrivals: the stamps are the sender's); a quartile beyond
 ``hole_periods`` x the current period replaces it only when fewer than 1 in 20 of those
 intervals are still one current period long (heavy loss keeps the period, a rate change does
-not). An accepted sample more
-than ``hole_periods`` nominal periods after the previous one closes a hole of
-``round(interval / period) - 1`` samples, counted in ``lost_estimated`` (the first estimate,
-after :data:`PERIOD_MIN_INTERVALS` intervals, also counts the holes among those). The hole's
+not). An accepted sample more than ``hole_periods`` nominal periods after the previous one
+closes a hole of ``round(interval / period) - 1`` samples, counted in ``lost_estimated`` (the
+first estimate, after :data:`PERIOD_MIN_INTERVALS` intervals, also counts the holes among
+those). The hole's
 stamp span is kept until the grid has passed it, and every block whose grid steps lie inside a
 hole carries it in :attr:`Resampled.holes` (the node flags those windows ``hole_interpolated``).
 A hole longer than ``max_gap`` is a pause of the stream, not a loss: it counts a ``gap`` event,
