@@ -33,6 +33,7 @@ full_freq_diff_pct=<p>`` (nodes and dofs of the full rings the cyclic model stan
 """
 
 import argparse
+import os
 from pathlib import Path
 import resource
 import shutil
@@ -223,6 +224,9 @@ def main(argv=None):
                     choices=('pair', 'ring', 'pinion-ring', 'wheel-ring', 'none'),
                     help='full-ring reference: the pair mesh, the rings of the same sectors,'
                          ' or none')
+    ap.add_argument('--threads', default='auto',
+                    type=lambda v: v if v == 'auto' else int(v),
+                    help='MKL threads of the cyclic harmonics: auto (the idle cores) or N')
     ap.add_argument('--workdir', default=None)
     ap.add_argument('--no-ccx', action='store_true', help='skip CalculiX (no comparison)')
     ap.add_argument('--ccx-timeout', type=float, default=900.0,
@@ -240,12 +244,14 @@ def main(argv=None):
     t0 = time.perf_counter()
     basis, report, parts = build_cyclic_basis(gearset, args.preset, args.order, n_modes,
                                               args.solver, config_path=args.config,
-                                              method=args.eigen, keep=True)
+                                              method=args.eigen, keep=True,
+                                              threads=args.threads)
     seconds = time.perf_counter() - t0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     f = basis.frequencies
     nd = report['nodal_diameter']
-    print(f'gear_twin cyclic precompute: {seconds:.1f} s, stages {report["seconds"]},'
+    print(f'gear_twin cyclic precompute: {seconds:.1f} s on {report["threads"]} MKL thread(s)'
+          f' (load average {os.getloadavg()[0]:.1f} at the end), stages {report["seconds"]},'
           f' peak RSS {peak_mb:.0f} MB', flush=True)
     for name, sec in report['sectors'].items():
         print(f'  {name}: z = {sec["teeth"]}, sector {sec["nodes"]} nodes / {sec["elements"]}'

@@ -9,6 +9,7 @@ issue's tolerances: frequencies 0.01 %, MAC 0.999, participation and stresses 0.
 """
 
 import json
+import os
 
 from gear_twin.cli.precompute import main
 from gear_twin.fe import assembly, cyclic
@@ -334,3 +335,43 @@ def test_harmonic_matrices_upper_triangle_in_the_analysed_order(solved):
         up.sort_indices()
         np.testing.assert_array_equal(hm.upper(a), up.data)
         assert abs(a - a.conj().T).max() <= 1e-12 * abs(a).max()
+
+
+def test_two_mkl_threads_give_the_same_modes_and_static_loads(solved):
+    # threads only changes who does the factorisations: same kept modes, same static
+    # harmonics, to round-off (PARDISO's parallel elimination sums in another order)
+    from gear_twin.fe import eigen
+    if not eigen.pardiso_available():
+        pytest.skip('MKL PARDISO not available: threads apply to PARDISO only')
+    gearset = solved['gearset']
+    mat = assembly.Elasticity.from_material(gearset.material)
+    sec, res, ring, rmap = solved['parts']['wheel']
+    f = gb_unit_loads(sec)
+    one = cyclic.solve_gear_cyclic(sec, mat, N_MODES, unit_loads=f, ops=res.operators,
+                                   threads=1)
+    two = cyclic.solve_gear_cyclic(sec, mat, N_MODES, unit_loads=f, ops=res.operators,
+                                   threads=2)
+    assert one.modes.omega2.size == two.modes.omega2.size > 0
+    np.testing.assert_allclose(two.modes.omega2, one.modes.omega2, rtol=1e-10)
+    scale = np.max(np.abs(one.static_harmonics))
+    assert np.max(np.abs(two.static_harmonics - one.static_harmonics)) <= 1e-9 * scale
+
+
+def gb_unit_loads(sec):
+    """Unit-load vectors of the sector's own gear on its reference tooth."""
+    from gear_twin.fe import static
+    return static.unit_load_vectors(sec.mesh)[:, sec.gear_index, :]
+
+
+def test_idle_threads_follow_the_load_average():
+    from gear_twin.fe import eigen
+    # one job of the load may be this process; a core is used when at least half of it is idle
+    assert [eigen.idle_threads(load, 2) for load in (0.0, 0.7, 1.5, 1.6, 2.0, 4.0)] == \
+        [2, 2, 2, 1, 1, 1]
+    assert [eigen.idle_threads(load, 8) for load in (0.0, 3.0, 9.0)] == [8, 6, 1]
+    assert eigen.idle_threads(0.0, 1) == 1
+    assert 1 <= eigen.idle_threads() <= (os.cpu_count() or 1)
+    assert eigen.resolve_threads(3) == 3
+    for bad in (0, -1, 1.5, 'two', True):
+        with pytest.raises(ValueError, match='threads'):
+            eigen.resolve_threads(bad)

@@ -75,3 +75,13 @@ def test_mode_table_columns():
     assert 'paper (Hz)' in mode_table([1000.0, 2000.0])
     plain = mode_table([1000.0, 2000.0], paper=False)
     assert 'paper' not in plain and '1000.00' in plain
+
+
+def test_bad_threads_is_a_usage_error_naming_the_option(tmp_path, capsys):
+    out = tmp_path / 'never.npz'
+    for bad in ('0', 'two', '-3'):
+        assert main(['--config', str(default_gearset_path()), '--out', str(out),
+                     '--threads', bad]) == 2
+        err = capsys.readouterr().err
+        assert f'--threads {bad}' in err and 'auto or an integer >= 1' in err
+    assert not out.exists()

@@ -34,6 +34,9 @@ def main(argv=None):
                          ' automatically, for blanks that are not cyclically symmetric).'
                          ' Without it, a file with the same fe hash is up to date however it'
                          ' was solved')
+    ap.add_argument('--threads', default='auto',
+                    help='MKL threads of the cyclic harmonics: auto (default: the cores the'
+                         ' load average leaves idle, at least 1) or a number >= 1')
     ap.add_argument('--export-dir', default=None,
                     help='also write the FE model as .inp, .bdf and .msh to this directory')
     ap.add_argument('--force', action='store_true', help='recompute even if --out is current')
@@ -48,6 +51,16 @@ def main(argv=None):
     if n_modes < 1:
         print(f'gear_twin_precompute: --modes {n_modes}: must be >= 1', file=sys.stderr)
         return 2
+    threads = args.threads
+    if threads != 'auto':
+        try:
+            threads = int(threads)
+        except ValueError:
+            threads = 0
+        if threads < 1:
+            print(f'gear_twin_precompute: --threads {args.threads}: allowed auto or an'
+                  ' integer >= 1 (MKL threads of the cyclic harmonics)', file=sys.stderr)
+            return 2
     want = fe_hash(gearset, args.preset, args.order, n_modes)
     from pathlib import Path
     out = Path(args.out)
@@ -89,7 +102,8 @@ def main(argv=None):
         if args.solution == 'cyclic':
             from gear_twin.fe.cyclic_precompute import build_cyclic_basis
             basis, report = build_cyclic_basis(gearset, args.preset, args.order, n_modes,
-                                               args.solver or 'auto', config_path=args.config)
+                                               args.solver or 'auto', config_path=args.config,
+                                               threads=threads)
             report['free_dofs'] = sum(s['independent_dofs'] for s in report['sectors'].values())
         else:
             basis, report, mesh = build_basis(gearset, args.preset, args.order, n_modes,
@@ -104,7 +118,8 @@ def main(argv=None):
         print(f'{out}: cyclic, sectors of {sec["pinion"]["nodes"]} / {sec["wheel"]["nodes"]}'
               f' nodes ({report["nodes"]} in the full rings, order {args.order}),'
               f' {sec["pinion"]["harmonics"]} + {sec["wheel"]["harmonics"]} harmonics,'
-              f' {n_modes} modes, {report["seconds"]["total"]:.1f} s, fe hash'
+              f' {n_modes} modes, {report["seconds"]["total"]:.1f} s on {report["threads"]}'
+              f' MKL thread(s), fe hash'
               f' {basis.config_hash}')
     else:
         print(f'{out}: {report["nodes"]} nodes, {report["elements"]} elements (order'

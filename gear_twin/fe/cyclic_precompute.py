@@ -24,7 +24,7 @@ the element size of the teeth in mesh (the sector tooth is the reference tooth).
 import json
 import time
 
-from gear_twin.fe import assembly, cyclic, static
+from gear_twin.fe import assembly, cyclic, eigen, static
 from gear_twin.fe.basis import fe_hash, FORMAT_VERSION, ModalBasis
 from gear_twin.fe.sector import mesh_gear_sector, ring_mesh
 from gear_twin.model.geometry import pair_geometry
@@ -57,19 +57,24 @@ def cyclic_blank_problem(gearset):
 
 
 def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='auto',
-                       n_contact=21, config_path='<yaml>', method='arpack', keep=False):
+                       n_contact=21, config_path='<yaml>', method='arpack', keep=False,
+                       threads='auto'):
     """
     Cyclic-symmetry FE precompute of both gears; return (ModalBasis, report[, parts]).
 
     solver: 'auto' or 'pardiso' (MKL PARDISO, complex Hermitian), 'scipy' (SuperLU, the
-    fallback without MKL). keep=True also returns {gear: (SectorMesh, GearCyclicResult, ring
-    GearMesh, RingMap)} for expansion (mode-shape views, tests).
+    fallback without MKL). threads: MKL threads of the harmonics' factorisations and solves,
+    'auto' (eigen.idle_threads: 2 on an idle 2-core machine, 1 when the other core is busy) or
+    an integer >= 1; the results are the same to round-off. keep=True also returns {gear:
+    (SectorMesh, GearCyclicResult, ring GearMesh, RingMap)} for expansion (mode-shape views,
+    tests).
     """
     from gear_twin.fe.precompute import _versions
 
     n_modes = int(gearset.model.n_modes if n_modes is None else n_modes)
     if n_modes < 1:
         raise ValueError(f'n_modes = {n_modes}: must be >= 1')
+    threads = eigen.resolve_threads(threads)
     t_all = time.perf_counter()
     geom = pair_geometry(gearset)
     mat = assembly.Elasticity.from_material(gearset.material)
@@ -86,7 +91,7 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         t1 = time.perf_counter()
         f = static.unit_load_vectors(sec.mesh)[:, g, :]
         res = cyclic.solve_gear_cyclic(sec, mat, n_modes, unit_loads=f, solver=solver,
-                                       method=method, threshold=threshold)
+                                       method=method, threshold=threshold, threads=threads)
         t2 = time.perf_counter()
         parts[name] = [sec, res, f]
         times[f'{name}_mesh'] = round(t1 - t0, 3)
@@ -190,7 +195,7 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         'elements_wheel': sectors['wheel']['ring_elements'],
         'dofs': 3 * ring_nodes, 'surface_vertices': int(verts_xyz.shape[0]),
         'surface_triangles': int(sum(t.shape[0] for t in tri_all)), 'n_modes': n_modes,
-        'n_contact': int(s_count), 'solver': sectors['pinion']['solver'],
+        'n_contact': int(s_count), 'solver': sectors['pinion']['solver'], 'threads': threads,
         'eigen_method': method,
         'residual_mass': max(sectors[n]['residual_mass'] for n in GEARS),
         'residual_stiffness': max(sectors[n]['residual_stiffness'] for n in GEARS),

@@ -12,6 +12,8 @@ K - sigma M as OPinv; modes are mass-normalised.
 
 from dataclasses import dataclass
 import functools
+import math
+import os
 import time
 
 import numpy as np
@@ -45,6 +47,42 @@ def _mkl():
 def pardiso_available():
     """Return True when pypardiso and its MKL library load."""
     return _mkl() is not None
+
+
+def idle_threads(load=None, cores=None):
+    """
+    Return the MKL threads worth using now: the cores the load average leaves idle.
+
+    cores: the cores this process may run on (os.sched_getaffinity); load: the 1-minute load
+    average (os.getloadavg), of which one job may be this process itself (its own imports and
+    meshing just before): threads = floor(cores - max(0, load - 1) + 0.5), clipped to
+    1 .. cores. Measured at the paper scale (bench/modal.py, 2 cores): 2 threads take the
+    cyclic precompute from 36.9 s to 29.7 s on an idle machine (load 0.7), while a 16k-dof
+    complex factorisation took 1.94 s on 2 threads against 0.96 s on 1 with the other core
+    busy (load ~4): hence the load test.
+    """
+    if cores is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cores = os.cpu_count() or 1
+    if load is None:
+        try:
+            load = os.getloadavg()[0]
+        except (AttributeError, OSError):
+            load = float(cores)
+    want = math.floor(cores - max(0.0, load - 1.0) + 0.5)
+    return max(1, min(int(cores), int(want)))
+
+
+def resolve_threads(threads):
+    """Return threads as an int: 'auto' -> idle_threads(), else an int >= 1 (ValueError)."""
+    if threads == 'auto':
+        return idle_threads()
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise ValueError(f'threads = {threads!r}: allowed "auto" or an integer >= 1'
+                         ' (MKL threads of the factorisations)')
+    return int(threads)
 
 
 class mkl_threads:
