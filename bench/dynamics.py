@@ -16,6 +16,7 @@ max|gear_twin - reference| / max|reference|; the bench also measures the referen
 Real-time factor: simulated seconds per CPU second of the kernel (process time, one core).
 """
 
+import argparse
 import math
 from pathlib import Path
 import time
@@ -71,9 +72,76 @@ def run_twin(model, torque, speed, block=None):
     return parts
 
 
-def main():
+def kernel_cases(gearset, torque, speed):
+    """
+    Return {name: (force_dynamic, modal_q)} of both kernels on short cases of the bench.
+
+    The single-stiffness kernel with the smooth ('spline') and the 'linear' participation
+    (through the resonance, and with an STE at 800 rpm), the pair kernel with the square
+    wave and the ltca table (ModalSet participation and a given per-pair one). A tree's
+    outputs saved with --save-outputs are compared with --compare-outputs (a speed change
+    must not move them beyond rounding).
+    """
+    from gear_twin.model.dynamics import with_pairs
+    from gear_twin.model.geometry import pair_geometry
+    from gear_twin.model.mesh_stiffness import iso_mesh_stiffness
+    from gear_twin.model.pairs import square_wave_pairs
+    from gear_twin.model.tooth_contact import pair_table
+
+    modes = synthetic_modes()
+    linear = ModalSet(modes.frequencies_hz, modes.damping_ratio, modes.phase,
+                      modes.participation, 'linear')
+    geom = pair_geometry(gearset)
+    n = 20000
+    i0 = torque.size // 2 - n // 2
+    sweep = (torque[i0:i0 + n], speed[i0:i0 + n])
+    rated = (np.full(n // 2, gearset.rating.torque), np.full(n // 2, gearset.rating.speed))
+    spline_m = build_model(gearset, modal=modes)
+    linear_m = build_model(gearset, modal=linear)
+    ste_m = build_model(gearset.with_model(transmission_error=(2e-6, 0.5e-6)), modal=linear)
+    table = pair_table(gearset, geom)
+    rng = np.random.default_rng(3)
+    part = rng.uniform(0.05, 0.4, (table.n_slots, table.n_cells, 2, modes.n_modes))
+    cases = {'spline_sweep': (spline_m, sweep), 'spline_800rpm': (spline_m, rated),
+             'linear_sweep': (linear_m, sweep), 'linear_ste_800rpm': (ste_m, rated),
+             'pairs_square_sweep': (with_pairs(spline_m, square_wave_pairs(
+                 geom, iso_mesh_stiffness(gearset, geom))), sweep),
+             'ltca_sweep': (with_pairs(spline_m, table), sweep),
+             'ltca_800rpm': (with_pairs(spline_m, table), rated),
+             'ltca_pair_participation_sweep': (with_pairs(spline_m, table, part), sweep)}
+    out = {}
+    for name, (model, (tq, sp)) in cases.items():
+        b = run_twin(model, tq, sp)
+        out[name] = (b.force_dynamic, b.modal_q)
+    return out
+
+
+def compare_outputs(path, gearset, torque, speed):
+    """Print max |new - old| of force and modal_q per case against the outputs saved at path."""
+    old = np.load(path)
+    for name, (force, q) in kernel_cases(gearset, torque, speed).items():
+        f0, q0 = old[name + '/force'], old[name + '/modal_q']
+        print(f'  vs saved outputs {name}: max|dF| {np.max(np.abs(force - f0)):.2e} N'
+              f' ({np.max(np.abs(force - f0)) / np.max(np.abs(f0)):.1e} of the peak), max|dq|'
+              f' {np.max(np.abs(q - q0)) / np.max(np.abs(q0)):.1e} of the peak')
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--save-outputs', metavar='NPZ', help='save the kernel cases\' outputs'
+                    ' (force, modal_q) to NPZ and exit')
+    ap.add_argument('--compare-outputs', metavar='NPZ', help='print max |new - old| of the'
+                    ' kernel cases against outputs saved with --save-outputs')
+    args = ap.parse_args(argv)
     gearset = load_gearset(ROOT / 'config' / 'paper_gearset.yaml').with_model(
         backlash=50e-6, stiffness_model='square_wave')
+    if args.save_outputs:
+        torque, speed = inputs(gearset, 1.0, gearset.model.internal_rate)
+        cases = kernel_cases(gearset, torque, speed)
+        np.savez(args.save_outputs, **{f'{k}/{w}': v for k, (f, q) in cases.items()
+                                       for w, v in (('force', f), ('modal_q', q))})
+        print(f'saved {len(cases)} kernel cases to {args.save_outputs}')
+        return
     modes = synthetic_modes()
     model = build_model(gearset, modal=modes)
     rate = model.internal_rate
@@ -113,6 +181,8 @@ def main():
                              - big.force_dynamic)),
                np.max(np.abs(np.concatenate([p.modal_q for p in small]) - big.modal_q)))
     print(f'  blocks of 500 vs one block (0.4 s): max abs difference {diff:.3g}')
+    if args.compare_outputs:
+        compare_outputs(args.compare_outputs, gearset, torque, speed)
 
     state = DynamicsState(model)
     state.reset(torque=torque[0], speed=speed[0])
