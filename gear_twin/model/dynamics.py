@@ -901,8 +901,13 @@ FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': N
 # Python) and with its array code written out in the loop body: passing ~25 arrays to helper
 # functions cost ~250 ns per call in reference-count updates and struct copies (measured),
 # more than the arithmetic. Only scalar helpers (and two tiny ones) remain.
-_kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
-_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
+# error_model='numpy': no zero-divisor check on a division (a check is a branch, and a branch
+# in a loop over the modes keeps it scalar: the modal_q output loop was ~12 % of the kernel's
+# time at 800 rpm, measured); no divisor in the kernels can be zero.
+_kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                          _nrt=False)
+_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                     inline='always', _nrt=False)
 
 
 @_inline

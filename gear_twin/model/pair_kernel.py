@@ -61,8 +61,11 @@ PIECE_TAYLOR_TERMS = 60       # Taylor terms of phi_5 on a piece (the kernel's c
 TQ_BINS = 64                  # bins of h / dt for the Taylor term count of a piece
 N_CACHE = 256                 # cached node exponentials of full steps (hashed, keyed by K)
 
-_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
-_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
+# error_model='numpy': no zero-divisor branches (they keep loops scalar; see dynamics.py).
+_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                   _nrt=False)
+_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                     inline='always', _nrt=False)
 
 
 @_inline
