@@ -1239,11 +1239,72 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         fd[j] = k * (xs[j] - e_j - dr) + c * vs[j]
                     else:
                         fd[j] = 0.0
-                jj0 = 0
-                ds0 = 0.0
-                for j in range(nn):
+                # Participation interval of the piece start (and of every node when the
+                # piece stays inside it, or for 'linear': its line continued).
+                q = pa - math.floor(pa)
+                if q < p_phase[0]:
+                    q += 1.0
+                if p_inv > 0.0:
+                    jj0 = min(int((q - p_phase[0]) * p_inv), n_p - 2)
+                else:
+                    jj0 = _k_search(p_phase, n_p - 1, q)
+                ds0 = q - p_phase[jj0]
+                fused = fast and (p_linear or ds0 + fbar * h < p_phase[jj0 + 1] - p_phase[jj0])
+                if fused:
+                    # Full step inside one interval: eta <- e^{lambda dt} eta + sum_j W_j u_j
+                    # in one loop over the modes, u_j = F_j P(ds_j) formed in registers.
+                    c0 = p_values[jj0, 0]
+                    c1 = p_values[jj0, 1]
+                    c2 = p_values[jj0, 2]
+                    c3 = p_values[jj0, 3]
+                    f0 = fd[0]
+                    f1 = fd[1]
+                    f2 = fd[2]
+                    f3 = fd[3]
+                    f4 = fd[4]
+                    d0 = ds0
+                    d1 = ds0 + fbar * svals[1]
+                    d2 = ds0 + fbar * svals[2]
+                    d3 = ds0 + fbar * svals[3]
+                    d4 = ds0 + fbar * svals[4]
+                    w0r = wr[0]
+                    w1r = wr[1]
+                    w2r = wr[2]
+                    w3r = wr[3]
+                    w4r = wr[4]
+                    w0i = wi[0]
+                    w1i = wi[1]
+                    w2i = wi[2]
+                    w3i = wi[3]
+                    w4i = wi[4]
+                    for i in range(nm):
+                        a1 = c2[i]
+                        a0 = c3[i]
+                        if p_linear:
+                            u0 = f0 * (a1 * d0 + a0)
+                            u1 = f1 * (a1 * d1 + a0)
+                            u2 = f2 * (a1 * d2 + a0)
+                            u3 = f3 * (a1 * d3 + a0)
+                            u4 = f4 * (a1 * d4 + a0)
+                        else:
+                            a3 = c0[i]
+                            a2 = c1[i]
+                            u0 = f0 * (((a3 * d0 + a2) * d0 + a1) * d0 + a0)
+                            u1 = f1 * (((a3 * d1 + a2) * d1 + a1) * d1 + a0)
+                            u2 = f2 * (((a3 * d2 + a2) * d2 + a1) * d2 + a0)
+                            u3 = f3 * (((a3 * d3 + a2) * d3 + a1) * d3 + a0)
+                            u4 = f4 * (((a3 * d4 + a2) * d4 + a1) * d4 + a0)
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        ar += w0r[i] * u0 + w1r[i] * u1 + w2r[i] * u2 + w3r[i] * u3 \
+                            + w4r[i] * u4
+                        ai += w0i[i] * u0 + w1i[i] * u1 + w2i[i] * u2 + w3i[i] * u3 \
+                            + w4i[i] * u4
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                for j in range(nn if not fused else 0):
                     f = fd[j]
-                    if p_linear and j > 0:
+                    if p_linear or j == 0:
                         # Linear participation: the line of the interval holding the piece
                         # start, continued; the nodes crossed are added exactly below.
                         jj = jj0
@@ -1258,8 +1319,6 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         else:
                             jj = _k_search(p_phase, n_p - 1, q)
                         ds = q - p_phase[jj]
-                        jj0 = jj
-                        ds0 = ds
                     c0 = p_values[jj, 0]
                     c1 = p_values[jj, 1]
                     c2 = p_values[jj, 2]
@@ -1267,7 +1326,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                     uj = uu[j]
                     for i in range(nm):
                         uj[i] = f * (((c0[i] * ds + c1[i]) * ds + c2[i]) * ds + c3[i])
-                if fast:
+                if fast and not fused:
                     # eta <- e^{lambda dt} eta + sum_j W_j u_j (node loop unrolled: NN fixed).
                     for i in range(nm):
                         ar = edr[i] * er[i] - edi[i] * ei[i]
