@@ -945,6 +945,19 @@ def _k_search(bp, size, frac):
 
 
 @_inline
+def _k_interval(p_phase, p_inv, n_p, phase):
+    """Interval jj of the periodic participation holding phase, and the offset in it."""
+    q = phase - math.floor(phase)
+    if q < p_phase[0]:
+        q += 1.0
+    if p_inv > 0.0:
+        jj = min(int((q - p_phase[0]) * p_inv), n_p - 2)
+    else:
+        jj = _k_search(p_phase, n_p - 1, q)
+    return jj, q - p_phase[jj]
+
+
+@_inline
 def _k_ste(ste_a, ste_psi, pa, fbar, s, deriv):
     """STE e (deriv False) or de/dt (deriv True) at offset s of a piece starting at phase pa."""
     total = 0.0
@@ -1241,18 +1254,43 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         fd[j] = 0.0
                 # Participation interval of the piece start (and of every node when the
                 # piece stays inside it, or for 'linear': its line continued).
-                q = pa - math.floor(pa)
-                if q < p_phase[0]:
-                    q += 1.0
-                if p_inv > 0.0:
-                    jj0 = min(int((q - p_phase[0]) * p_inv), n_p - 2)
-                else:
-                    jj0 = _k_search(p_phase, n_p - 1, q)
-                ds0 = q - p_phase[jj0]
-                fused = fast and (p_linear or ds0 + fbar * h < p_phase[jj0 + 1] - p_phase[jj0])
-                if fused:
-                    # Full step inside one interval: eta <- e^{lambda dt} eta + sum_j W_j u_j
-                    # in one loop over the modes, u_j = F_j P(ds_j) formed in registers.
+                jj0, ds0 = _k_interval(p_phase, p_inv, n_p, pa)
+                one = p_linear or ds0 + fbar * h < p_phase[jj0 + 1] - p_phase[jj0]
+                if fast and not one:
+                    # Full step across interval ends: each node's own interval and offset.
+                    j1, d1 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[1])
+                    j2, d2 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[2])
+                    j3, d3 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[3])
+                    j4, d4 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[4])
+                    f0 = fd[0]
+                    f1 = fd[1]
+                    f2 = fd[2]
+                    f3 = fd[3]
+                    f4 = fd[4]
+                    p0 = p_values[jj0]
+                    p1 = p_values[j1]
+                    p2 = p_values[j2]
+                    p3 = p_values[j3]
+                    p4 = p_values[j4]
+                    for i in range(nm):
+                        u0 = f0 * (((p0[0, i] * ds0 + p0[1, i]) * ds0 + p0[2, i]) * ds0
+                                   + p0[3, i])
+                        u1 = f1 * (((p1[0, i] * d1 + p1[1, i]) * d1 + p1[2, i]) * d1 + p1[3, i])
+                        u2 = f2 * (((p2[0, i] * d2 + p2[1, i]) * d2 + p2[2, i]) * d2 + p2[3, i])
+                        u3 = f3 * (((p3[0, i] * d3 + p3[1, i]) * d3 + p3[2, i]) * d3 + p3[3, i])
+                        u4 = f4 * (((p4[0, i] * d4 + p4[1, i]) * d4 + p4[2, i]) * d4 + p4[3, i])
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        ar += wr[0, i] * u0 + wr[1, i] * u1 + wr[2, i] * u2 + wr[3, i] * u3 \
+                            + wr[4, i] * u4
+                        ai += wi[0, i] * u0 + wi[1, i] * u1 + wi[2, i] * u2 + wi[3, i] * u3 \
+                            + wi[4, i] * u4
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                if fast and one:
+                    # Full step inside one interval (or 'linear': its line continued):
+                    # eta <- e^{lambda dt} eta + sum_j W_j u_j in one loop over the modes,
+                    # u_j = F_j P(ds_j) formed in registers.
                     c0 = p_values[jj0, 0]
                     c1 = p_values[jj0, 1]
                     c2 = p_values[jj0, 2]
@@ -1302,7 +1340,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             + w4i[i] * u4
                         er[i] = ar if abs(ar) >= TINY else 0.0
                         ei[i] = ai if abs(ai) >= TINY else 0.0
-                for j in range(nn if not fused else 0):
+                for j in range(nn if not fast else 0):
                     f = fd[j]
                     if p_linear or j == 0:
                         # Linear participation: the line of the interval holding the piece
@@ -1310,15 +1348,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         jj = jj0
                         ds = ds0 + fbar * svals[j]
                     else:
-                        q = pa + fbar * svals[j]
-                        q = q - math.floor(q)
-                        if q < p_phase[0]:
-                            q += 1.0
-                        if p_inv > 0.0:
-                            jj = min(int((q - p_phase[0]) * p_inv), n_p - 2)
-                        else:
-                            jj = _k_search(p_phase, n_p - 1, q)
-                        ds = q - p_phase[jj]
+                        jj, ds = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[j])
                     c0 = p_values[jj, 0]
                     c1 = p_values[jj, 1]
                     c2 = p_values[jj, 2]
@@ -1326,16 +1356,6 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                     uj = uu[j]
                     for i in range(nm):
                         uj[i] = f * (((c0[i] * ds + c1[i]) * ds + c2[i]) * ds + c3[i])
-                if fast and not fused:
-                    # eta <- e^{lambda dt} eta + sum_j W_j u_j (node loop unrolled: NN fixed).
-                    for i in range(nm):
-                        ar = edr[i] * er[i] - edi[i] * ei[i]
-                        ai = edr[i] * ei[i] + edi[i] * er[i]
-                        for j in range(NN):
-                            ar += wr[j, i] * uu[j, i]
-                            ai += wi[j, i] * uu[j, i]
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
                 if not fast:
                     for mm in range(NN):
                         for i in range(nm):
