@@ -89,6 +89,7 @@ PHI_COEFFICIENTS = _lagrange_phi_coefficients(LOBATTO)
 # Monomial coefficients of the node interpolant: g = MONOMIAL @ values, p(x) = sum_b g_b x^b.
 MONOMIAL = np.linalg.inv(np.vander(LOBATTO, LOBATTO.size, increasing=True))
 INV_FACTORIAL = np.array([1.0 / math.factorial(j) for j in range(LOBATTO.size + 2)])
+RECIPROCAL = np.array([0.0] + [1.0 / k for k in range(1, 70)])   # 1/k (a kernel constant)
 
 
 @dataclass(frozen=True, eq=False)
@@ -1012,6 +1013,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
     nm = lam_re.size
     nh = ste_a.size
     n_p = p_phase.size
+    n_tp = tp_re.shape[0]
     use_bl = backlash > 0.0
     gap_tol = 1e-18
     lam_abs_max = 0.0
@@ -1368,25 +1370,29 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         zi[i] = lam_im[i] * h
                     zmax = lam_abs_max * h
                     if zmax <= 1.5:
-                        # Taylor series of phi_n (fixed term count) + downward recurrence.
+                        # phi_5(lambda h) = sum_q T[q] (h/dt)^q q! / (q + 5)!, T[q] = (lambda dt)^q
+                        # / q! (the table of the kinks): one real multiply-add per term and
+                        # mode; terms until the remainder bound is 1e-17 of phi_5 (T holds
+                        # enough: its own bound is looser), then the downward recurrence.
                         n_terms = 1
                         bound = 1.0
-                        while bound > 1e-17 and n_terms < 60:
-                            bound *= zmax / (nn + n_terms)
+                        while bound > 1e-17 and n_terms < n_tp:
+                            bound *= zmax * RECIPROCAL[nn + n_terms]
                             n_terms += 1
+                        th = h / dt
+                        prn = pr[nn]
+                        pin = pi[nn]
                         for i in range(nm):
-                            pr[nn, i] = ifact[nn]
-                            pi[nn, i] = 0.0
-                            pr[0, i] = ifact[nn]     # running Taylor term
-                            pi[0, i] = 0.0
+                            prn[i] = ifact[nn]
+                            pin[i] = 0.0
+                        cq = ifact[nn]
                         for kk in range(1, n_terms):
-                            r = 1.0 / (nn + kk)
+                            cq *= th * kk * RECIPROCAL[nn + kk]
+                            tr = tp_re[kk]
+                            ti = tp_im[kk]
                             for i in range(nm):
-                                a = (pr[0, i] * zr[i] - pi[0, i] * zi[i]) * r
-                                pi[0, i] = (pr[0, i] * zi[i] + pi[0, i] * zr[i]) * r
-                                pr[0, i] = a
-                                pr[nn, i] += a
-                                pi[nn, i] += pi[0, i]
+                                prn[i] += tr[i] * cq
+                                pin[i] += ti[i] * cq
                         for j in range(nn - 1, -1, -1):
                             for i in range(nm):
                                 pr[j, i] = zr[i] * pr[j + 1, i] - zi[i] * pi[j + 1, i] + ifact[j]
