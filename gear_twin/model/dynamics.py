@@ -62,7 +62,8 @@ import math
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS
+from gear_twin.model.pair_kernel import (_modal_piece_upward, modal_taylor_update, N_CACHE,
+                                         pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -1393,34 +1394,10 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             for i in range(nm):
                                 prn[i] += tr[i] * cq
                                 pin[i] += ti[i] * cq
-                        for j in range(nn - 1, -1, -1):
-                            for i in range(nm):
-                                pr[j, i] = zr[i] * pr[j + 1, i] - zi[i] * pi[j + 1, i] + ifact[j]
-                                pi[j, i] = zr[i] * pi[j + 1, i] + zi[i] * pr[j + 1, i]
+                        modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei)
                     else:
                         # Large |lambda h| (low internal rate): upward recurrence is stable.
-                        for i in range(nm):
-                            ez = math.exp(zr[i])
-                            pr[0, i] = ez * math.cos(zi[i])
-                            pi[0, i] = ez * math.sin(zi[i])
-                            den = zr[i] * zr[i] + zi[i] * zi[i]
-                            for j in range(nn):
-                                ar = pr[j, i] - ifact[j]
-                                ai = pi[j, i]
-                                pr[j + 1, i] = (ar * zr[i] + ai * zi[i]) / den
-                                pi[j + 1, i] = (ai * zr[i] - ar * zi[i]) / den
-                    for i in range(nm):
-                        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
-                        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
-                        er[i] = a
-                    for i in range(nm):
-                        ar = er[i]
-                        ai = ei[i]
-                        for mm in range(NN):
-                            ar += pr[mm + 1, i] * bm[mm, i]
-                            ai += pi[mm + 1, i] * bm[mm, i]
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                        _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
                 span = fbar * h
                 if p_linear and span > 0.0:
                     # Nodes of the linear participation crossed inside the piece: at offset

@@ -262,6 +262,48 @@ def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
             break
 
 
+@_inline
+def modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei):
+    """
+    eta <- phi_0(z) eta + sum_m phi_(m+1)(z) b_m for every mode, given phi_5(z) (prn, pin).
+
+    The downward recurrence phi_k = z phi_(k+1) + 1/k!, the propagation and the quadrature in
+    one straight loop over the modes (vectorises); transients below TINY are flushed.
+    """
+    b0 = bm[0]
+    b1 = bm[1]
+    b2 = bm[2]
+    b3 = bm[3]
+    b4 = bm[4]
+    f4 = ifact[4]
+    f3 = ifact[3]
+    f2 = ifact[2]
+    for i in range(zr.size):
+        zr_ = zr[i]
+        zi_ = zi[i]
+        qr = prn[i]
+        qi = pin[i]
+        ar = qr * b4[i]
+        ai = qi * b4[i]
+        qr, qi = zr_ * qr - zi_ * qi + f4, zr_ * qi + zi_ * qr
+        ar += qr * b3[i]
+        ai += qi * b3[i]
+        qr, qi = zr_ * qr - zi_ * qi + f3, zr_ * qi + zi_ * qr
+        ar += qr * b2[i]
+        ai += qi * b2[i]
+        qr, qi = zr_ * qr - zi_ * qi + f2, zr_ * qi + zi_ * qr
+        ar += qr * b1[i]
+        ai += qi * b1[i]
+        qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+        ar += qr * b0[i]
+        ai += qi * b0[i]
+        qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+        ar += qr * er[i] - qi * ei[i]
+        ai += qr * ei[i] + qi * er[i]
+        er[i] = ar if abs(ar) >= TINY else 0.0
+        ei[i] = ai if abs(ai) >= TINY else 0.0
+
+
 @_jit
 def _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei):
     """Modal update of a piece with large |lambda h| (low internal rate): upward phi_k."""
@@ -719,40 +761,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                             for i in range(nm):
                                 prn[i] += tr[i] * thq
                                 pin[i] += ti[i] * thq
-                        # Downward recurrence phi_k = z phi_(k+1) + 1/k!, the propagation and the
-                        # quadrature in one straight loop over the modes (vectorises).
-                        b0 = bm[0]
-                        b1 = bm[1]
-                        b2 = bm[2]
-                        b3 = bm[3]
-                        b4 = bm[4]
-                        f4 = ifact[4]
-                        f3 = ifact[3]
-                        f2 = ifact[2]
-                        for i in range(nm):
-                            zr_ = zr[i]
-                            zi_ = zi[i]
-                            qr = prn[i]
-                            qi = pin[i]
-                            ar = qr * b4[i]
-                            ai = qi * b4[i]
-                            qr, qi = zr_ * qr - zi_ * qi + f4, zr_ * qi + zi_ * qr
-                            ar += qr * b3[i]
-                            ai += qi * b3[i]
-                            qr, qi = zr_ * qr - zi_ * qi + f3, zr_ * qi + zi_ * qr
-                            ar += qr * b2[i]
-                            ai += qi * b2[i]
-                            qr, qi = zr_ * qr - zi_ * qi + f2, zr_ * qi + zi_ * qr
-                            ar += qr * b1[i]
-                            ai += qi * b1[i]
-                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
-                            ar += qr * b0[i]
-                            ai += qi * b0[i]
-                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
-                            ar += qr * er[i] - qi * ei[i]
-                            ai += qr * ei[i] + qi * er[i]
-                            er[i] = ar if abs(ar) >= TINY else 0.0
-                            ei[i] = ai if abs(ai) >= TINY else 0.0
+                        modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei)
                     else:
                         _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
             x = xs[nn - 1]
