@@ -270,6 +270,36 @@ def test_modal_oscillators_against_solve_ivp(gearset):
     np.testing.assert_allclose(block.modal_q[-1], q_static, rtol=1e-6)
 
 
+def wide_modes(n=22, interpolation='spline', phases=32):
+    """n modes 1.6-9 kHz: enough that the kernels' loops over the modes run their vector code."""
+    ph = np.arange(phases) / phases
+    i = np.arange(n)[:, None]
+    part = (0.05 + 0.015 * i) * (1.0 + 0.4 * np.cos(2 * np.pi * ph[None, :] + i))
+    return ModalSet(np.linspace(1600.0, 9000.0, n), np.full(n, 0.02), ph, part, interpolation)
+
+
+@pytest.mark.parametrize('interpolation', ['spline', 'linear'])
+def test_many_modes_through_resonance_against_solve_ivp(gearset, interpolation):
+    # 22 modes (vector loops with a remainder), backlash, contact loss, full steps inside and
+    # across participation intervals, stiffness breakpoints and contact events (pieces).
+    gs = gearset.with_model(backlash=50e-6, n_modes=22)
+    model = build_model(gs, modal=wide_modes(22, interpolation))
+    n = 250
+    speed = np.full(n, 6100.3 * math.pi / 30)
+    torque = np.full(n, 89.5)
+    block, _ = run(model, torque, speed, torque=89.5)
+    state = DynamicsState(model)
+    state.reset(torque=89.5)
+    ref = solve_reference(model, state, torque, speed, rtol=1e-10)
+    assert np.any(block.contact == 0)
+    f_err = np.max(np.abs(block.force_dynamic - ref['force_dynamic'])) / np.max(
+        np.abs(ref['force_dynamic']))
+    assert f_err < 1e-6, f_err
+    err = np.max(np.abs(block.modal_q - ref['modal_q']), axis=0) / np.max(
+        np.abs(ref['modal_q']), axis=0)
+    assert np.all(err < 1e-6), err
+
+
 def test_low_load_dynamic_factor_is_one_and_flagged(gearset):
     model = build_model(gearset)
     block, _ = run(model, np.zeros(100), np.full(100, 80.0))

@@ -153,6 +153,26 @@ def test_relief_extended_contact_series_compliance_against_solve_ivp(gearset):
     assert np.any(block.contact == 0) and np.any(block.contact == -1)
 
 
+def test_ltca_table_many_modes_against_solve_ivp(gearset):
+    # The loaded-tooth-contact table (many cells: pieces every step) with 22 modes, so the
+    # pair kernel's loops over the modes run their vector code, near the resonance.
+    from gear_twin.model.tooth_contact import pair_table
+
+    gs = gearset.with_model(backlash=20e-6, n_modes=22)
+    table = pair_table(gs, pair_geometry(gs))
+    ms = ModalSet(np.linspace(1600.0, 9000.0, 22), np.full(22, 0.02), np.arange(8) / 8.0,
+                  np.full((22, 8), 0.3))
+    model = with_pairs(build_model(gs, modal=ms), table, synthetic_participation(table, 22))
+    torque, speed = run_inputs(gs, 160, 5800.0, ripple=1.3, f_ripple=1500.0)
+    st = DynamicsState(model)
+    st.reset(torque=torque[0], phase=0.3)
+    ref_state = DynamicsState(model)
+    ref_state.reset(torque=torque[0], phase=0.3)
+    block = advance(model, st, torque, speed)
+    ref = solve_pair_reference(model, ref_state, torque, speed)
+    compare(block, ref, 2e-8)
+
+
 def test_pairs_block_size_invariance_bit_identical(gearset):
     gs = gearset.with_model(stiffness_model='square_wave', backlash=20e-6,
                             transmission_error=[0.5e-6])
