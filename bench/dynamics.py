@@ -128,7 +128,7 @@ def compare_outputs(path, gearset, torque, speed):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    ap.add_argument('--save-outputs', metavar='NPZ', help='save the kernel cases\' outputs'
+    ap.add_argument('--save-outputs', metavar='NPZ', help="save the kernel cases' outputs"
                     ' (force, modal_q) to NPZ and exit')
     ap.add_argument('--compare-outputs', metavar='NPZ', help='print max |new - old| of the'
                     ' kernel cases against outputs saved with --save-outputs')

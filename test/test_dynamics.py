@@ -271,7 +271,7 @@ def test_modal_oscillators_against_solve_ivp(gearset):
 
 
 def wide_modes(n=22, interpolation='spline', phases=32):
-    """n modes 1.6-9 kHz: enough that the kernels' loops over the modes run their vector code."""
+    """Return n modes 1.6-9 kHz (enough for the kernels' vector loops over the modes)."""
     ph = np.arange(phases) / phases
     i = np.arange(n)[:, None]
     part = (0.05 + 0.015 * i) * (1.0 + 0.4 * np.cos(2 * np.pi * ph[None, :] + i))

@@ -907,7 +907,7 @@ FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': N
 # in a loop over the modes keeps it scalar: the modal_q output loop was ~12 % of the kernel's
 # time at 800 rpm, measured); no divisor in the kernels can be zero.
 _kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
-                          _nrt=False)
+                         _nrt=False)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
                      inline='always', _nrt=False)
 

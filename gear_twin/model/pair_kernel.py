@@ -63,7 +63,7 @@ N_CACHE = 256                 # cached node exponentials of full steps (hashed, 
 
 # error_model='numpy': no zero-divisor branches (they keep loops scalar; see dynamics.py).
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
-                   _nrt=False)
+                  _nrt=False)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
                      inline='always', _nrt=False)
 
@@ -265,7 +265,7 @@ def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
 @_inline
 def modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei):
     """
-    eta <- phi_0(z) eta + sum_m phi_(m+1)(z) b_m for every mode, given phi_5(z) (prn, pin).
+    Update eta <- phi_0(z) eta + sum_m phi_(m+1)(z) b_m of every mode, given phi_5(z).
 
     The downward recurrence phi_k = z phi_(k+1) + 1/k!, the propagation and the quadrature in
     one straight loop over the modes (vectorises); transients below TINY are flushed.
