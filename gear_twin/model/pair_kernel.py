@@ -689,7 +689,73 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         elif act[j] == -1:
                             fjn[j, jn] = kk[j] * (dj + backlash + ra[j] + rb[j] * s
                                                   + damp_share)
-                if full:
+                # Touching pairs of a full step: up to two take the one-loop update below.
+                ja = -1
+                jb = -1
+                n_touch = 0
+                for j in range(nj):
+                    if act[j] != 0:
+                        n_touch += 1
+                        if ja < 0:
+                            ja = j
+                        else:
+                            jb = j
+                if full and n_touch <= 2:
+                    # eta <- e^{lambda dt} eta + sum_n W_n u_n in one loop over the modes, with
+                    # u_n = sum_j F_jn (p0_j + ps_j w_n) of the (at most two) touching pairs
+                    # formed in registers (a missing pair: zero forces on pair a's rows).
+                    if ja < 0:
+                        ja = 0
+                    fa0 = fjn[ja, 0] if n_touch > 0 else 0.0
+                    fa1 = fjn[ja, 1] if n_touch > 0 else 0.0
+                    fa2 = fjn[ja, 2] if n_touch > 0 else 0.0
+                    fa3 = fjn[ja, 3] if n_touch > 0 else 0.0
+                    fa4 = fjn[ja, 4] if n_touch > 0 else 0.0
+                    fb0 = fjn[jb, 0] if n_touch > 1 else 0.0
+                    fb1 = fjn[jb, 1] if n_touch > 1 else 0.0
+                    fb2 = fjn[jb, 2] if n_touch > 1 else 0.0
+                    fb3 = fjn[jb, 3] if n_touch > 1 else 0.0
+                    fb4 = fjn[jb, 4] if n_touch > 1 else 0.0
+                    if jb < 0:
+                        jb = ja
+                    w0_ = fjn[nj, 0]
+                    w1_ = fjn[nj, 1]
+                    w2_ = fjn[nj, 2]
+                    w3_ = fjn[nj, 3]
+                    w4_ = fjn[nj, 4]
+                    ga0 = fa0 * w0_
+                    ga1 = fa1 * w1_
+                    ga2 = fa2 * w2_
+                    ga3 = fa3 * w3_
+                    ga4 = fa4 * w4_
+                    gb0 = fb0 * w0_
+                    gb1 = fb1 * w1_
+                    gb2 = fb2 * w2_
+                    gb3 = fb3 * w3_
+                    gb4 = fb4 * w4_
+                    pa0 = p0t[ja, lev]
+                    psa = pst[ja, lev]
+                    pb0 = p0t[jb, lev]
+                    psb = pst[jb, lev]
+                    for i in range(nm):
+                        qa = pa0[i]
+                        sa = psa[i]
+                        qb = pb0[i]
+                        sb = psb[i]
+                        u0 = fa0 * qa + ga0 * sa + fb0 * qb + gb0 * sb
+                        u1 = fa1 * qa + ga1 * sa + fb1 * qb + gb1 * sb
+                        u2 = fa2 * qa + ga2 * sa + fb2 * qb + gb2 * sb
+                        u3 = fa3 * qa + ga3 * sa + fb3 * qb + gb3 * sb
+                        u4 = fa4 * qa + ga4 * sa + fb4 * qb + gb4 * sb
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        ar += wr[0, i] * u0 + wr[1, i] * u1 + wr[2, i] * u2 + wr[3, i] * u3 \
+                            + wr[4, i] * u4
+                        ai += wi[0, i] * u0 + wi[1, i] * u1 + wi[2, i] * u2 + wi[3, i] * u3 \
+                            + wi[4, i] * u4
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                elif full:
                     for jn in range(nn):
                         uj = uu[jn]
                         wph = fjn[nj, jn]
