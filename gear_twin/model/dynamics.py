@@ -913,23 +913,34 @@ _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='num
 
 
 @_inline
-def _k_expm(k, c, m, s):
-    """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
+def _k_expm_params(k, c, m):
+    """Return (a, b2, b) of the closed form e^{A s}: a = -c/2m, b2 = k/m - a^2, b = sqrt|b2|."""
     a = -0.5 * c / m
     b2 = k / m - a * a
+    return a, b2, math.sqrt(abs(b2))
+
+
+@_inline
+def _k_expm_at(a, b2, b, km, s):
+    """Closed-form e^{A s} as (e11, e12, e21, e22) from _k_expm_params (km = k/m)."""
     if b2 > 0.0:
-        b = math.sqrt(b2)
         cs = math.cos(b * s)
         sn = math.sin(b * s) / b
     elif b2 < 0.0:
-        g = math.sqrt(-b2)
-        cs = math.cosh(g * s)
-        sn = math.sinh(g * s) / g
+        cs = math.cosh(b * s)
+        sn = math.sinh(b * s) / b
     else:
         cs = 1.0
         sn = s
     ea = math.exp(a * s)
-    return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+    return ea * (cs - a * sn), ea * sn, -ea * km * sn, ea * (cs + a * sn)
+
+
+@_inline
+def _k_expm(k, c, m, s):
+    """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
+    a, b2, b = _k_expm_params(k, c, m)
+    return _k_expm_at(a, b2, b, k / m, s)
 
 
 @_inline
@@ -983,12 +994,12 @@ def _k_eval(s, regime, m, x0, v0, fa, g1, hx, hv, px0, pxs, e11, e12, e21, e22):
 
 
 @_inline
-def _k_gap(s, regime, k, c, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
+def _k_gap(s, regime, ex, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
            ste_psi, pa, fbar):
-    """Gap delta = x - e and its rate at offset s of a piece (closed form)."""
+    """Gap delta = x - e and its rate at offset s of a piece (closed form; ex: (a, b2, b, k/m))."""
     e11 = e12 = e21 = e22 = 0.0
     if regime != 0:
-        e11, e12, e21, e22 = _k_expm(k, c, m, s)
+        e11, e12, e21, e22 = _k_expm_at(ex[0], ex[1], ex[2], ex[3], s)
     xj, vj = _k_eval(s, regime, m, x, v, fa, g1, hx, hv, px0, pxs, e11, e12, e21, e22)
     if regime != 0:
         for hh in range(omh.size):
@@ -1064,6 +1075,9 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 continue
             h = tau_bp - tau if at_bp else dt - tau
             k = levels[lev]
+            # e^{A s} parameters of the piece (one square root; every node and gap uses them).
+            ea_, eb2_, eb_ = _k_expm_params(k, c, m)
+            ex = (ea_, eb2_, eb_, k / m)
             dr = -backlash if regime == -1 else 0.0
             pa = phi0 + fbar * tau
             fa = f_prev + g1 * tau
@@ -1112,7 +1126,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             e21 = etab[lev, j, 2]
                             e22 = etab[lev, j, 3]
                         else:
-                            e11, e12, e21, e22 = _k_expm(k, c, m, s)
+                            e11, e12, e21, e22 = _k_expm_at(ea_, eb2_, eb_, k / m, s)
                     else:
                         e11 = e12 = e21 = e22 = 0.0
                     xj, vj = _k_eval(s, regime, m, x, v, fa, g1, hx, hv, px0, pxs,
@@ -1191,7 +1205,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             a_hi = svals[j]
                             for it in range(60):
                                 sm = 0.5 * (a_lo + a_hi)
-                                gx, gv = _k_gap(sm, regime, k, c, m, x, v, fa, g1, hx, hv, px0,
+                                gx, gv = _k_gap(sm, regime, ex, m, x, v, fa, g1, hx, hv, px0,
                                                 pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
                                                 ste_psi, pa, fbar)
                                 if (gv < 0.0) == is_min:
@@ -1200,7 +1214,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                                     a_hi = sm
                                 if a_hi - a_lo <= 1e-15 * dt:
                                     break
-                            gx, gv = _k_gap(a_lo, regime, k, c, m, x, v, fa, g1, hx, hv, px0,
+                            gx, gv = _k_gap(a_lo, regime, ex, m, x, v, fa, g1, hx, hv, px0,
                                             pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
                                             ste_psi, pa, fbar)
                             if is_min and gx < bound:
@@ -1223,7 +1237,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 sx = 0.5 * (lo + hi)
                 root = hi
                 for it in range(100):
-                    xj, vj = _k_gap(sx, regime, k, c, m, x, v, fa, g1, hx, hv, px0, pxs,
+                    xj, vj = _k_gap(sx, regime, ex, m, x, v, fa, g1, hx, hv, px0, pxs,
                                     xh_re[:nh], xh_im[:nh], omh[:nh], ste_a, ste_psi, pa, fbar)
                     g = sgn * (xj - thr)
                     gd = sgn * vj
