@@ -62,8 +62,9 @@ import math
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import (_modal_piece_upward, modal_taylor_update, N_CACHE,
-                                         pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
+from gear_twin.model.pair_kernel import (_modal_piece_upward, expm_at as _k_expm_at,
+                                         expm_params as _k_expm_params, modal_taylor_update,
+                                         N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -910,30 +911,6 @@ _kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model=
                          _nrt=False)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
                      inline='always', _nrt=False)
-
-
-@_inline
-def _k_expm_params(k, c, m):
-    """Return (a, b2, b) of the closed form e^{A s}: a = -c/2m, b2 = k/m - a^2, b = sqrt|b2|."""
-    a = -0.5 * c / m
-    b2 = k / m - a * a
-    return a, b2, math.sqrt(abs(b2))
-
-
-@_inline
-def _k_expm_at(a, b2, b, km, s):
-    """Closed-form e^{A s} as (e11, e12, e21, e22) from _k_expm_params (km = k/m)."""
-    if b2 > 0.0:
-        cs = math.cos(b * s)
-        sn = math.sin(b * s) / b
-    elif b2 < 0.0:
-        cs = math.cosh(b * s)
-        sn = math.sinh(b * s) / b
-    else:
-        cs = 1.0
-        sn = s
-    ea = math.exp(a * s)
-    return ea * (cs - a * sn), ea * sn, -ea * km * sn, ea * (cs + a * sn)
 
 
 @_inline

@@ -69,37 +69,44 @@ _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='num
 
 
 @_inline
-def _expm(k, c, m, s):
-    """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
+def expm_params(k, c, m):
+    """Return (a, b2, b) of the closed form e^{A s}: a = -c/2m, b2 = k/m - a^2, b = sqrt|b2|."""
     a = -0.5 * c / m
     b2 = k / m - a * a
+    return a, b2, math.sqrt(abs(b2))
+
+
+@_inline
+def expm_at(a, b2, b, km, s):
+    """
+    Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22).
+
+    From expm_params (km = k/m): a piece computes them once (the inlined copies of one
+    formula had each its square roots hoisted to every piece, measured).
+    """
     if b2 > 0.0:
-        b = math.sqrt(b2)
         cs = math.cos(b * s)
         sn = math.sin(b * s) / b
     elif b2 < 0.0:
-        g = math.sqrt(-b2)
-        cs = math.cosh(g * s)
-        sn = math.sinh(g * s) / g
+        cs = math.cosh(b * s)
+        sn = math.sinh(b * s) / b
     else:
         cs = 1.0
         sn = s
     ea = math.exp(a * s)
-    return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+    return ea * (cs - a * sn), ea * sn, -ea * km * sn, ea * (cs + a * sn)
 
 
 @_inline
-def _expm_nodes(k, c, m, h, x1, en):
+def _expm_nodes(a, b2, b, km, h, x1, en):
     """
     e^{A s} at the inner Lobatto nodes s = (x1, 1/2, 1 - x1, 1) h into en[1:5] (rows e11..e22).
 
     Two sine/cosine/exponential evaluations (at x1 h and h / 2) instead of four: the others by
     the double-angle and difference formulas (underdamped; otherwise each node directly).
+    a, b2, b from expm_params, km = k/m.
     """
-    a = -0.5 * c / m
-    b2 = k / m - a * a
     if b2 > 0.0:
-        b = math.sqrt(b2)
         c1 = math.cos(b * x1 * h)
         s1 = math.sin(b * x1 * h)
         c2 = math.cos(0.5 * b * h)
@@ -113,7 +120,6 @@ def _expm_nodes(k, c, m, h, x1, en):
         e4 = e2 * e2
         e3 = e4 / e1
         ib = 1.0 / b
-        km = k / m
         for jn in range(1, 5):
             if jn == 1:
                 cs, sn, ea = c1, s1 * ib, e1
@@ -130,7 +136,7 @@ def _expm_nodes(k, c, m, h, x1, en):
     else:
         for jn in range(1, 5):
             xi = x1 if jn == 1 else (0.5 if jn == 2 else (1.0 - x1 if jn == 3 else 1.0))
-            e11, e12, e21, e22 = _expm(k, c, m, xi * h)
+            e11, e12, e21, e22 = expm_at(a, b2, b, km, xi * h)
             en[jn, 0] = e11
             en[jn, 1] = e12
             en[jn, 2] = e21
@@ -171,12 +177,15 @@ def _ste(ste_a, ste_psi, pa, fbar, s, deriv):
 
 
 @_inline
-def _state(s, free, k, c, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
-    """Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included)."""
+def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
+    """Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included).
+
+    ex: (a, b2, b, k/m) of the piece's e^{A s} (expm_params).
+    """
     if free:
         return (x0 + v0 * s + (0.5 * fa * s * s + ga * s * s * s / 6.0) / m,
                 v0 + (fa * s + 0.5 * ga * s * s) / m)
-    e11, e12, e21, e22 = _expm(k, c, m, s)
+    e11, e12, e21, e22 = expm_at(ex[0], ex[1], ex[2], ex[3], s)
     xj = e11 * hx + e12 * hv + px0 + pxs * s
     vj = e21 * hx + e22 * hv + pxs
     for hh in range(omh.size):
@@ -224,7 +233,9 @@ def _sums(act, kk, ra, rb, backlash):
 def _flank_gap(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
                ste_psi, pa, fbar, side, raj, rbj, backlash, fser, cs, r0s, r1s):
     """Gap of a pair flank and its rate at offset sv of a piece (closed form, STE included)."""
-    xm, vm = _state(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh)
+    ea_, eb2_, eb_ = expm_params(kc, ca, m)
+    xm, vm = _state(sv, free, (ea_, eb2_, eb_, kc / m), m, x, v, fa, g1, hx, hv, px0, pxs,
+                    xh_re, xh_im, omh)
     if ste_a.size > 0:
         xm -= _ste(ste_a, ste_psi, pa, fbar, sv, False)
         vm -= _ste(ste_a, ste_psi, pa, fbar, sv, True)
@@ -559,6 +570,9 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
             kc = kraw / fser
             free = not kc > 0.0
             ca = 0.0 if free else c
+            # e^{A s} parameters of the piece (one square root for every node).
+            ea_, eb2_, eb_ = expm_params(kc, ca, m)
+            ex = (ea_, eb2_, eb_, kc / m)
             hx = 0.0
             hv = 0.0
             px0 = 0.0
@@ -606,9 +620,9 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         ec = ecache[hk % n_cache]
                         if ckey[hk % n_cache] != kc:
                             ckey[hk % n_cache] = kc
-                            _expm_nodes(kc, c, m, dt, nodes[1], ec)
+                            _expm_nodes(ea_, eb2_, eb_, ex[3], dt, nodes[1], ec)
                     else:
-                        _expm_nodes(kc, c, m, h, nodes[1], ec)
+                        _expm_nodes(ea_, eb2_, eb_, ex[3], h, nodes[1], ec)
                 for jn in range(1, nn):
                     s = nodes[jn] * h
                     svals[jn] = s
@@ -616,7 +630,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         xs[jn] = ec[jn, 0] * hx + ec[jn, 1] * hv + px0 + pxs * s
                         vs[jn] = ec[jn, 2] * hx + ec[jn, 3] * hv + pxs
                     else:
-                        xs[jn], vs[jn] = _state(s, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                        xs[jn], vs[jn] = _state(s, free, ex, m, x, v, fa, g1, hx, hv,
                                                 px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
                                                 omh[:nh_use])
                 if attempt == 1 or n_events >= MAX_EVENTS:
