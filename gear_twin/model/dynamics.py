@@ -1378,7 +1378,20 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             prn[i] = ifact[nn]
                             pin[i] = 0.0
                         cq = ifact[nn]
-                        for kk in range(1, n_terms):
+                        kk = 1
+                        while kk + 1 < n_terms:
+                            # Two terms a pass over the modes.
+                            c1_ = cq * th * kk * RECIPROCAL[nn + kk]
+                            cq = c1_ * th * (kk + 1) * RECIPROCAL[nn + kk + 1]
+                            tr = tp_re[kk]
+                            ti = tp_im[kk]
+                            tr2 = tp_re[kk + 1]
+                            ti2 = tp_im[kk + 1]
+                            for i in range(nm):
+                                prn[i] += tr[i] * c1_ + tr2[i] * cq
+                                pin[i] += ti[i] * c1_ + ti2[i] * cq
+                            kk += 2
+                        if kk < n_terms:
                             cq *= th * kk * RECIPROCAL[nn + kk]
                             tr = tp_re[kk]
                             ti = tp_im[kk]
