@@ -1380,7 +1380,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         cq = ifact[nn]
                         kk = 1
                         while kk + 1 < n_terms:
-                            # Two terms a pass over the modes.
+                            # Two terms a pass over the modes (measured: 2 beat 1 and 4).
                             c1_ = cq * th * kk * RECIPROCAL[nn + kk]
                             cq = c1_ * th * (kk + 1) * RECIPROCAL[nn + kk + 1]
                             tr = tp_re[kk]
