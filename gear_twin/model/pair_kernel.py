@@ -178,7 +178,8 @@ def _ste(ste_a, ste_psi, pa, fbar, s, deriv):
 
 @_inline
 def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
-    """Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included).
+    """
+    Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included).
 
     ex: (a, b2, b, k/m) of the piece's e^{A s} (expm_params).
     """
