@@ -62,7 +62,9 @@ import math
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS
+from gear_twin.model.pair_kernel import (_modal_piece_upward, expm_at as _k_expm_at,
+                                         expm_params as _k_expm_params, modal_taylor_update,
+                                         N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -89,6 +91,7 @@ PHI_COEFFICIENTS = _lagrange_phi_coefficients(LOBATTO)
 # Monomial coefficients of the node interpolant: g = MONOMIAL @ values, p(x) = sum_b g_b x^b.
 MONOMIAL = np.linalg.inv(np.vander(LOBATTO, LOBATTO.size, increasing=True))
 INV_FACTORIAL = np.array([1.0 / math.factorial(j) for j in range(LOBATTO.size + 2)])
+RECIPROCAL = np.array([0.0] + [1.0 / k for k in range(1, 70)])   # 1/k (a kernel constant)
 
 
 @dataclass(frozen=True, eq=False)
@@ -901,28 +904,20 @@ FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': N
 # Python) and with its array code written out in the loop body: passing ~25 arrays to helper
 # functions cost ~250 ns per call in reference-count updates and struct copies (measured),
 # more than the arithmetic. Only scalar helpers (and two tiny ones) remain.
-_kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
-_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
+# error_model='numpy': no zero-divisor check on a division (a check is a branch, and a branch
+# in a loop over the modes keeps it scalar: the modal_q output loop was ~12 % of the kernel's
+# time at 800 rpm, measured); no divisor in the kernels can be zero.
+_kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                         _nrt=False)
+_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                     inline='always', _nrt=False)
 
 
 @_inline
 def _k_expm(k, c, m, s):
     """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
-    a = -0.5 * c / m
-    b2 = k / m - a * a
-    if b2 > 0.0:
-        b = math.sqrt(b2)
-        cs = math.cos(b * s)
-        sn = math.sin(b * s) / b
-    elif b2 < 0.0:
-        g = math.sqrt(-b2)
-        cs = math.cosh(g * s)
-        sn = math.sinh(g * s) / g
-    else:
-        cs = 1.0
-        sn = s
-    ea = math.exp(a * s)
-    return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+    a, b2, b = _k_expm_params(k, c, m)
+    return _k_expm_at(a, b2, b, k / m, s)
 
 
 @_inline
@@ -937,6 +932,19 @@ def _k_search(bp, size, frac):
         else:
             hi = mid
     return lo
+
+
+@_inline
+def _k_interval(p_phase, p_inv, n_p, phase):
+    """Interval jj of the periodic participation holding phase, and the offset in it."""
+    q = phase - math.floor(phase)
+    if q < p_phase[0]:
+        q += 1.0
+    if p_inv > 0.0:
+        jj = min(int((q - p_phase[0]) * p_inv), n_p - 2)
+    else:
+        jj = _k_search(p_phase, n_p - 1, q)
+    return jj, q - p_phase[jj]
 
 
 @_inline
@@ -963,12 +971,12 @@ def _k_eval(s, regime, m, x0, v0, fa, g1, hx, hv, px0, pxs, e11, e12, e21, e22):
 
 
 @_inline
-def _k_gap(s, regime, k, c, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
+def _k_gap(s, regime, ex, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
            ste_psi, pa, fbar):
-    """Gap delta = x - e and its rate at offset s of a piece (closed form)."""
+    """Gap delta = x - e and its rate at offset s of a piece (closed form; ex: (a, b2, b, k/m))."""
     e11 = e12 = e21 = e22 = 0.0
     if regime != 0:
-        e11, e12, e21, e22 = _k_expm(k, c, m, s)
+        e11, e12, e21, e22 = _k_expm_at(ex[0], ex[1], ex[2], ex[3], s)
     xj, vj = _k_eval(s, regime, m, x, v, fa, g1, hx, hv, px0, pxs, e11, e12, e21, e22)
     if regime != 0:
         for hh in range(omh.size):
@@ -994,6 +1002,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
     nm = lam_re.size
     nh = ste_a.size
     n_p = p_phase.size
+    n_tp = tp_re.shape[0]
     use_bl = backlash > 0.0
     gap_tol = 1e-18
     lam_abs_max = 0.0
@@ -1043,6 +1052,9 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 continue
             h = tau_bp - tau if at_bp else dt - tau
             k = levels[lev]
+            # e^{A s} parameters of the piece (one square root; every node and gap uses them).
+            ea_, eb2_, eb_ = _k_expm_params(k, c, m)
+            ex = (ea_, eb2_, eb_, k / m)
             dr = -backlash if regime == -1 else 0.0
             pa = phi0 + fbar * tau
             fa = f_prev + g1 * tau
@@ -1091,7 +1103,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             e21 = etab[lev, j, 2]
                             e22 = etab[lev, j, 3]
                         else:
-                            e11, e12, e21, e22 = _k_expm(k, c, m, s)
+                            e11, e12, e21, e22 = _k_expm_at(ea_, eb2_, eb_, k / m, s)
                     else:
                         e11 = e12 = e21 = e22 = 0.0
                     xj, vj = _k_eval(s, regime, m, x, v, fa, g1, hx, hv, px0, pxs,
@@ -1170,7 +1182,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             a_hi = svals[j]
                             for it in range(60):
                                 sm = 0.5 * (a_lo + a_hi)
-                                gx, gv = _k_gap(sm, regime, k, c, m, x, v, fa, g1, hx, hv, px0,
+                                gx, gv = _k_gap(sm, regime, ex, m, x, v, fa, g1, hx, hv, px0,
                                                 pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
                                                 ste_psi, pa, fbar)
                                 if (gv < 0.0) == is_min:
@@ -1179,7 +1191,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                                     a_hi = sm
                                 if a_hi - a_lo <= 1e-15 * dt:
                                     break
-                            gx, gv = _k_gap(a_lo, regime, k, c, m, x, v, fa, g1, hx, hv, px0,
+                            gx, gv = _k_gap(a_lo, regime, ex, m, x, v, fa, g1, hx, hv, px0,
                                             pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
                                             ste_psi, pa, fbar)
                             if is_min and gx < bound:
@@ -1202,7 +1214,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 sx = 0.5 * (lo + hi)
                 root = hi
                 for it in range(100):
-                    xj, vj = _k_gap(sx, regime, k, c, m, x, v, fa, g1, hx, hv, px0, pxs,
+                    xj, vj = _k_gap(sx, regime, ex, m, x, v, fa, g1, hx, hv, px0, pxs,
                                     xh_re[:nh], xh_im[:nh], omh[:nh], ste_a, ste_psi, pa, fbar)
                     g = sgn * (xj - thr)
                     gd = sgn * vj
@@ -1234,27 +1246,103 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         fd[j] = k * (xs[j] - e_j - dr) + c * vs[j]
                     else:
                         fd[j] = 0.0
-                jj0 = 0
-                ds0 = 0.0
-                for j in range(nn):
+                # Participation interval of the piece start (and of every node when the
+                # piece stays inside it, or for 'linear': its line continued).
+                jj0, ds0 = _k_interval(p_phase, p_inv, n_p, pa)
+                one = p_linear or ds0 + fbar * h < p_phase[jj0 + 1] - p_phase[jj0]
+                if fast and not one:
+                    # Full step across interval ends: each node's own interval and offset.
+                    j1, d1 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[1])
+                    j2, d2 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[2])
+                    j3, d3 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[3])
+                    j4, d4 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[4])
+                    f0 = fd[0]
+                    f1 = fd[1]
+                    f2 = fd[2]
+                    f3 = fd[3]
+                    f4 = fd[4]
+                    p0 = p_values[jj0]
+                    p1 = p_values[j1]
+                    p2 = p_values[j2]
+                    p3 = p_values[j3]
+                    p4 = p_values[j4]
+                    for i in range(nm):
+                        u0 = f0 * (((p0[0, i] * ds0 + p0[1, i]) * ds0 + p0[2, i]) * ds0
+                                   + p0[3, i])
+                        u1 = f1 * (((p1[0, i] * d1 + p1[1, i]) * d1 + p1[2, i]) * d1 + p1[3, i])
+                        u2 = f2 * (((p2[0, i] * d2 + p2[1, i]) * d2 + p2[2, i]) * d2 + p2[3, i])
+                        u3 = f3 * (((p3[0, i] * d3 + p3[1, i]) * d3 + p3[2, i]) * d3 + p3[3, i])
+                        u4 = f4 * (((p4[0, i] * d4 + p4[1, i]) * d4 + p4[2, i]) * d4 + p4[3, i])
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        ar += wr[0, i] * u0 + wr[1, i] * u1 + wr[2, i] * u2 + wr[3, i] * u3 \
+                            + wr[4, i] * u4
+                        ai += wi[0, i] * u0 + wi[1, i] * u1 + wi[2, i] * u2 + wi[3, i] * u3 \
+                            + wi[4, i] * u4
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                if fast and one:
+                    # Full step inside one interval (or 'linear': its line continued):
+                    # eta <- e^{lambda dt} eta + sum_j W_j u_j in one loop over the modes,
+                    # u_j = F_j P(ds_j) formed in registers.
+                    c0 = p_values[jj0, 0]
+                    c1 = p_values[jj0, 1]
+                    c2 = p_values[jj0, 2]
+                    c3 = p_values[jj0, 3]
+                    f0 = fd[0]
+                    f1 = fd[1]
+                    f2 = fd[2]
+                    f3 = fd[3]
+                    f4 = fd[4]
+                    d0 = ds0
+                    d1 = ds0 + fbar * svals[1]
+                    d2 = ds0 + fbar * svals[2]
+                    d3 = ds0 + fbar * svals[3]
+                    d4 = ds0 + fbar * svals[4]
+                    w0r = wr[0]
+                    w1r = wr[1]
+                    w2r = wr[2]
+                    w3r = wr[3]
+                    w4r = wr[4]
+                    w0i = wi[0]
+                    w1i = wi[1]
+                    w2i = wi[2]
+                    w3i = wi[3]
+                    w4i = wi[4]
+                    for i in range(nm):
+                        a1 = c2[i]
+                        a0 = c3[i]
+                        if p_linear:
+                            u0 = f0 * (a1 * d0 + a0)
+                            u1 = f1 * (a1 * d1 + a0)
+                            u2 = f2 * (a1 * d2 + a0)
+                            u3 = f3 * (a1 * d3 + a0)
+                            u4 = f4 * (a1 * d4 + a0)
+                        else:
+                            a3 = c0[i]
+                            a2 = c1[i]
+                            u0 = f0 * (((a3 * d0 + a2) * d0 + a1) * d0 + a0)
+                            u1 = f1 * (((a3 * d1 + a2) * d1 + a1) * d1 + a0)
+                            u2 = f2 * (((a3 * d2 + a2) * d2 + a1) * d2 + a0)
+                            u3 = f3 * (((a3 * d3 + a2) * d3 + a1) * d3 + a0)
+                            u4 = f4 * (((a3 * d4 + a2) * d4 + a1) * d4 + a0)
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        ar += w0r[i] * u0 + w1r[i] * u1 + w2r[i] * u2 + w3r[i] * u3 \
+                            + w4r[i] * u4
+                        ai += w0i[i] * u0 + w1i[i] * u1 + w2i[i] * u2 + w3i[i] * u3 \
+                            + w4i[i] * u4
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                for j in range(nn if not fast else 0):
                     f = fd[j]
-                    if p_linear and j > 0:
+                    if p_linear or j == 0:
                         # Linear participation: the line of the interval holding the piece
                         # start, continued; the nodes crossed are added exactly below.
                         jj = jj0
                         ds = ds0 + fbar * svals[j]
                     else:
-                        q = pa + fbar * svals[j]
-                        q = q - math.floor(q)
-                        if q < p_phase[0]:
-                            q += 1.0
-                        if p_inv > 0.0:
-                            jj = min(int((q - p_phase[0]) * p_inv), n_p - 2)
-                        else:
-                            jj = _k_search(p_phase, n_p - 1, q)
-                        ds = q - p_phase[jj]
-                        jj0 = jj
-                        ds0 = ds
+                        jj, ds = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[j])
                     c0 = p_values[jj, 0]
                     c1 = p_values[jj, 1]
                     c2 = p_values[jj, 2]
@@ -1262,16 +1350,6 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                     uj = uu[j]
                     for i in range(nm):
                         uj[i] = f * (((c0[i] * ds + c1[i]) * ds + c2[i]) * ds + c3[i])
-                if fast:
-                    # eta <- e^{lambda dt} eta + sum_j W_j u_j (node loop unrolled: NN fixed).
-                    for i in range(nm):
-                        ar = edr[i] * er[i] - edi[i] * ei[i]
-                        ai = edr[i] * ei[i] + edi[i] * er[i]
-                        for j in range(NN):
-                            ar += wr[j, i] * uu[j, i]
-                            ai += wi[j, i] * uu[j, i]
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
                 if not fast:
                     for mm in range(NN):
                         for i in range(nm):
@@ -1284,53 +1362,46 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                         zi[i] = lam_im[i] * h
                     zmax = lam_abs_max * h
                     if zmax <= 1.5:
-                        # Taylor series of phi_n (fixed term count) + downward recurrence.
+                        # phi_5(lambda h) = sum_q T[q] (h/dt)^q q! / (q + 5)!, T[q] = (lambda dt)^q
+                        # / q! (the table of the kinks): one real multiply-add per term and
+                        # mode; terms until the remainder bound is 1e-17 of phi_5 (T holds
+                        # enough: its own bound is looser), then the downward recurrence.
                         n_terms = 1
                         bound = 1.0
-                        while bound > 1e-17 and n_terms < 60:
-                            bound *= zmax / (nn + n_terms)
+                        while bound > 1e-17 and n_terms < n_tp:
+                            bound *= zmax * RECIPROCAL[nn + n_terms]
                             n_terms += 1
+                        th = h / dt
+                        prn = pr[nn]
+                        pin = pi[nn]
                         for i in range(nm):
-                            pr[nn, i] = ifact[nn]
-                            pi[nn, i] = 0.0
-                            pr[0, i] = ifact[nn]     # running Taylor term
-                            pi[0, i] = 0.0
-                        for kk in range(1, n_terms):
-                            r = 1.0 / (nn + kk)
+                            prn[i] = ifact[nn]
+                            pin[i] = 0.0
+                        cq = ifact[nn]
+                        kk = 1
+                        while kk + 1 < n_terms:
+                            # Two terms a pass over the modes (measured: 2 beat 1 and 4).
+                            c1_ = cq * th * kk * RECIPROCAL[nn + kk]
+                            cq = c1_ * th * (kk + 1) * RECIPROCAL[nn + kk + 1]
+                            tr = tp_re[kk]
+                            ti = tp_im[kk]
+                            tr2 = tp_re[kk + 1]
+                            ti2 = tp_im[kk + 1]
                             for i in range(nm):
-                                a = (pr[0, i] * zr[i] - pi[0, i] * zi[i]) * r
-                                pi[0, i] = (pr[0, i] * zi[i] + pi[0, i] * zr[i]) * r
-                                pr[0, i] = a
-                                pr[nn, i] += a
-                                pi[nn, i] += pi[0, i]
-                        for j in range(nn - 1, -1, -1):
+                                prn[i] += tr[i] * c1_ + tr2[i] * cq
+                                pin[i] += ti[i] * c1_ + ti2[i] * cq
+                            kk += 2
+                        if kk < n_terms:
+                            cq *= th * kk * RECIPROCAL[nn + kk]
+                            tr = tp_re[kk]
+                            ti = tp_im[kk]
                             for i in range(nm):
-                                pr[j, i] = zr[i] * pr[j + 1, i] - zi[i] * pi[j + 1, i] + ifact[j]
-                                pi[j, i] = zr[i] * pi[j + 1, i] + zi[i] * pr[j + 1, i]
+                                prn[i] += tr[i] * cq
+                                pin[i] += ti[i] * cq
+                        modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei)
                     else:
                         # Large |lambda h| (low internal rate): upward recurrence is stable.
-                        for i in range(nm):
-                            ez = math.exp(zr[i])
-                            pr[0, i] = ez * math.cos(zi[i])
-                            pi[0, i] = ez * math.sin(zi[i])
-                            den = zr[i] * zr[i] + zi[i] * zi[i]
-                            for j in range(nn):
-                                ar = pr[j, i] - ifact[j]
-                                ai = pi[j, i]
-                                pr[j + 1, i] = (ar * zr[i] + ai * zi[i]) / den
-                                pi[j + 1, i] = (ai * zr[i] - ar * zi[i]) / den
-                    for i in range(nm):
-                        a = pr[0, i] * er[i] - pi[0, i] * ei[i]
-                        ei[i] = pr[0, i] * ei[i] + pi[0, i] * er[i]
-                        er[i] = a
-                    for i in range(nm):
-                        ar = er[i]
-                        ai = ei[i]
-                        for mm in range(NN):
-                            ar += pr[mm + 1, i] * bm[mm, i]
-                            ai += pi[mm + 1, i] * bm[mm, i]
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                        _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
                 span = fbar * h
                 if p_linear and span > 0.0:
                     # Nodes of the linear participation crossed inside the piece: at offset

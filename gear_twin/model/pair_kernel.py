@@ -61,42 +61,52 @@ PIECE_TAYLOR_TERMS = 60       # Taylor terms of phi_5 on a piece (the kernel's c
 TQ_BINS = 64                  # bins of h / dt for the Taylor term count of a piece
 N_CACHE = 256                 # cached node exponentials of full steps (hashed, keyed by K)
 
-_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, _nrt=False)
-_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, inline='always', _nrt=False)
+# error_model='numpy': no zero-divisor branches (they keep loops scalar; see dynamics.py).
+_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                  _nrt=False)
+_inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
+                     inline='always', _nrt=False)
 
 
 @_inline
-def _expm(k, c, m, s):
-    """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
+def expm_params(k, c, m):
+    """Return (a, b2, b) of the closed form e^{A s}: a = -c/2m, b2 = k/m - a^2, b = sqrt|b2|."""
     a = -0.5 * c / m
     b2 = k / m - a * a
+    return a, b2, math.sqrt(abs(b2))
+
+
+@_inline
+def expm_at(a, b2, b, km, s):
+    """
+    Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22).
+
+    From expm_params (km = k/m): a piece computes them once (the inlined copies of one
+    formula had each its square roots hoisted to every piece, measured).
+    """
     if b2 > 0.0:
-        b = math.sqrt(b2)
         cs = math.cos(b * s)
         sn = math.sin(b * s) / b
     elif b2 < 0.0:
-        g = math.sqrt(-b2)
-        cs = math.cosh(g * s)
-        sn = math.sinh(g * s) / g
+        cs = math.cosh(b * s)
+        sn = math.sinh(b * s) / b
     else:
         cs = 1.0
         sn = s
     ea = math.exp(a * s)
-    return ea * (cs - a * sn), ea * sn, -ea * k / m * sn, ea * (cs + a * sn)
+    return ea * (cs - a * sn), ea * sn, -ea * km * sn, ea * (cs + a * sn)
 
 
 @_inline
-def _expm_nodes(k, c, m, h, x1, en):
+def _expm_nodes(a, b2, b, km, h, x1, en):
     """
     e^{A s} at the inner Lobatto nodes s = (x1, 1/2, 1 - x1, 1) h into en[1:5] (rows e11..e22).
 
     Two sine/cosine/exponential evaluations (at x1 h and h / 2) instead of four: the others by
     the double-angle and difference formulas (underdamped; otherwise each node directly).
+    a, b2, b from expm_params, km = k/m.
     """
-    a = -0.5 * c / m
-    b2 = k / m - a * a
     if b2 > 0.0:
-        b = math.sqrt(b2)
         c1 = math.cos(b * x1 * h)
         s1 = math.sin(b * x1 * h)
         c2 = math.cos(0.5 * b * h)
@@ -110,7 +120,6 @@ def _expm_nodes(k, c, m, h, x1, en):
         e4 = e2 * e2
         e3 = e4 / e1
         ib = 1.0 / b
-        km = k / m
         for jn in range(1, 5):
             if jn == 1:
                 cs, sn, ea = c1, s1 * ib, e1
@@ -127,7 +136,7 @@ def _expm_nodes(k, c, m, h, x1, en):
     else:
         for jn in range(1, 5):
             xi = x1 if jn == 1 else (0.5 if jn == 2 else (1.0 - x1 if jn == 3 else 1.0))
-            e11, e12, e21, e22 = _expm(k, c, m, xi * h)
+            e11, e12, e21, e22 = expm_at(a, b2, b, km, xi * h)
             en[jn, 0] = e11
             en[jn, 1] = e12
             en[jn, 2] = e21
@@ -168,12 +177,16 @@ def _ste(ste_a, ste_psi, pa, fbar, s, deriv):
 
 
 @_inline
-def _state(s, free, k, c, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
-    """Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included)."""
+def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
+    """
+    Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included).
+
+    ex: (a, b2, b, k/m) of the piece's e^{A s} (expm_params).
+    """
     if free:
         return (x0 + v0 * s + (0.5 * fa * s * s + ga * s * s * s / 6.0) / m,
                 v0 + (fa * s + 0.5 * ga * s * s) / m)
-    e11, e12, e21, e22 = _expm(k, c, m, s)
+    e11, e12, e21, e22 = expm_at(ex[0], ex[1], ex[2], ex[3], s)
     xj = e11 * hx + e12 * hv + px0 + pxs * s
     vj = e21 * hx + e22 * hv + pxs
     for hh in range(omh.size):
@@ -221,7 +234,9 @@ def _sums(act, kk, ra, rb, backlash):
 def _flank_gap(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
                ste_psi, pa, fbar, side, raj, rbj, backlash, fser, cs, r0s, r1s):
     """Gap of a pair flank and its rate at offset sv of a piece (closed form, STE included)."""
-    xm, vm = _state(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh)
+    ea_, eb2_, eb_ = expm_params(kc, ca, m)
+    xm, vm = _state(sv, free, (ea_, eb2_, eb_, kc / m), m, x, v, fa, g1, hx, hv, px0, pxs,
+                    xh_re, xh_im, omh)
     if ste_a.size > 0:
         xm -= _ste(ste_a, ste_psi, pa, fbar, sv, False)
         vm -= _ste(ste_a, ste_psi, pa, fbar, sv, True)
@@ -257,6 +272,48 @@ def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
                 changed = True
         if not changed:
             break
+
+
+@_inline
+def modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei):
+    """
+    Update eta <- phi_0(z) eta + sum_m phi_(m+1)(z) b_m of every mode, given phi_5(z).
+
+    The downward recurrence phi_k = z phi_(k+1) + 1/k!, the propagation and the quadrature in
+    one straight loop over the modes (vectorises); transients below TINY are flushed.
+    """
+    b0 = bm[0]
+    b1 = bm[1]
+    b2 = bm[2]
+    b3 = bm[3]
+    b4 = bm[4]
+    f4 = ifact[4]
+    f3 = ifact[3]
+    f2 = ifact[2]
+    for i in range(zr.size):
+        zr_ = zr[i]
+        zi_ = zi[i]
+        qr = prn[i]
+        qi = pin[i]
+        ar = qr * b4[i]
+        ai = qi * b4[i]
+        qr, qi = zr_ * qr - zi_ * qi + f4, zr_ * qi + zi_ * qr
+        ar += qr * b3[i]
+        ai += qi * b3[i]
+        qr, qi = zr_ * qr - zi_ * qi + f3, zr_ * qi + zi_ * qr
+        ar += qr * b2[i]
+        ai += qi * b2[i]
+        qr, qi = zr_ * qr - zi_ * qi + f2, zr_ * qi + zi_ * qr
+        ar += qr * b1[i]
+        ai += qi * b1[i]
+        qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+        ar += qr * b0[i]
+        ai += qi * b0[i]
+        qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+        ar += qr * er[i] - qi * ei[i]
+        ai += qr * ei[i] + qi * er[i]
+        er[i] = ar if abs(ar) >= TINY else 0.0
+        ei[i] = ai if abs(ai) >= TINY else 0.0
 
 
 @_jit
@@ -514,6 +571,9 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
             kc = kraw / fser
             free = not kc > 0.0
             ca = 0.0 if free else c
+            # e^{A s} parameters of the piece (one square root for every node).
+            ea_, eb2_, eb_ = expm_params(kc, ca, m)
+            ex = (ea_, eb2_, eb_, kc / m)
             hx = 0.0
             hv = 0.0
             px0 = 0.0
@@ -561,9 +621,9 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         ec = ecache[hk % n_cache]
                         if ckey[hk % n_cache] != kc:
                             ckey[hk % n_cache] = kc
-                            _expm_nodes(kc, c, m, dt, nodes[1], ec)
+                            _expm_nodes(ea_, eb2_, eb_, ex[3], dt, nodes[1], ec)
                     else:
-                        _expm_nodes(kc, c, m, h, nodes[1], ec)
+                        _expm_nodes(ea_, eb2_, eb_, ex[3], h, nodes[1], ec)
                 for jn in range(1, nn):
                     s = nodes[jn] * h
                     svals[jn] = s
@@ -571,7 +631,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         xs[jn] = ec[jn, 0] * hx + ec[jn, 1] * hv + px0 + pxs * s
                         vs[jn] = ec[jn, 2] * hx + ec[jn, 3] * hv + pxs
                     else:
-                        xs[jn], vs[jn] = _state(s, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                        xs[jn], vs[jn] = _state(s, free, ex, m, x, v, fa, g1, hx, hv,
                                                 px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
                                                 omh[:nh_use])
                 if attempt == 1 or n_events >= MAX_EVENTS:
@@ -644,7 +704,73 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         elif act[j] == -1:
                             fjn[j, jn] = kk[j] * (dj + backlash + ra[j] + rb[j] * s
                                                   + damp_share)
-                if full:
+                # Touching pairs of a full step: up to two take the one-loop update below.
+                ja = -1
+                jb = -1
+                n_touch = 0
+                for j in range(nj):
+                    if act[j] != 0:
+                        n_touch += 1
+                        if ja < 0:
+                            ja = j
+                        else:
+                            jb = j
+                if full and n_touch <= 2:
+                    # eta <- e^{lambda dt} eta + sum_n W_n u_n in one loop over the modes, with
+                    # u_n = sum_j F_jn (p0_j + ps_j w_n) of the (at most two) touching pairs
+                    # formed in registers (a missing pair: zero forces on pair a's rows).
+                    if ja < 0:
+                        ja = 0
+                    fa0 = fjn[ja, 0] if n_touch > 0 else 0.0
+                    fa1 = fjn[ja, 1] if n_touch > 0 else 0.0
+                    fa2 = fjn[ja, 2] if n_touch > 0 else 0.0
+                    fa3 = fjn[ja, 3] if n_touch > 0 else 0.0
+                    fa4 = fjn[ja, 4] if n_touch > 0 else 0.0
+                    fb0 = fjn[jb, 0] if n_touch > 1 else 0.0
+                    fb1 = fjn[jb, 1] if n_touch > 1 else 0.0
+                    fb2 = fjn[jb, 2] if n_touch > 1 else 0.0
+                    fb3 = fjn[jb, 3] if n_touch > 1 else 0.0
+                    fb4 = fjn[jb, 4] if n_touch > 1 else 0.0
+                    if jb < 0:
+                        jb = ja
+                    w0_ = fjn[nj, 0]
+                    w1_ = fjn[nj, 1]
+                    w2_ = fjn[nj, 2]
+                    w3_ = fjn[nj, 3]
+                    w4_ = fjn[nj, 4]
+                    ga0 = fa0 * w0_
+                    ga1 = fa1 * w1_
+                    ga2 = fa2 * w2_
+                    ga3 = fa3 * w3_
+                    ga4 = fa4 * w4_
+                    gb0 = fb0 * w0_
+                    gb1 = fb1 * w1_
+                    gb2 = fb2 * w2_
+                    gb3 = fb3 * w3_
+                    gb4 = fb4 * w4_
+                    pa0 = p0t[ja, lev]
+                    psa = pst[ja, lev]
+                    pb0 = p0t[jb, lev]
+                    psb = pst[jb, lev]
+                    for i in range(nm):
+                        qa = pa0[i]
+                        sa = psa[i]
+                        qb = pb0[i]
+                        sb = psb[i]
+                        u0 = fa0 * qa + ga0 * sa + fb0 * qb + gb0 * sb
+                        u1 = fa1 * qa + ga1 * sa + fb1 * qb + gb1 * sb
+                        u2 = fa2 * qa + ga2 * sa + fb2 * qb + gb2 * sb
+                        u3 = fa3 * qa + ga3 * sa + fb3 * qb + gb3 * sb
+                        u4 = fa4 * qa + ga4 * sa + fb4 * qb + gb4 * sb
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        ar += wr[0, i] * u0 + wr[1, i] * u1 + wr[2, i] * u2 + wr[3, i] * u3 \
+                            + wr[4, i] * u4
+                        ai += wi[0, i] * u0 + wi[1, i] * u1 + wi[2, i] * u2 + wi[3, i] * u3 \
+                            + wi[4, i] * u4
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                elif full:
                     for jn in range(nn):
                         uj = uu[jn]
                         wph = fjn[nj, jn]
@@ -716,40 +842,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                             for i in range(nm):
                                 prn[i] += tr[i] * thq
                                 pin[i] += ti[i] * thq
-                        # Downward recurrence phi_k = z phi_(k+1) + 1/k!, the propagation and the
-                        # quadrature in one straight loop over the modes (vectorises).
-                        b0 = bm[0]
-                        b1 = bm[1]
-                        b2 = bm[2]
-                        b3 = bm[3]
-                        b4 = bm[4]
-                        f4 = ifact[4]
-                        f3 = ifact[3]
-                        f2 = ifact[2]
-                        for i in range(nm):
-                            zr_ = zr[i]
-                            zi_ = zi[i]
-                            qr = prn[i]
-                            qi = pin[i]
-                            ar = qr * b4[i]
-                            ai = qi * b4[i]
-                            qr, qi = zr_ * qr - zi_ * qi + f4, zr_ * qi + zi_ * qr
-                            ar += qr * b3[i]
-                            ai += qi * b3[i]
-                            qr, qi = zr_ * qr - zi_ * qi + f3, zr_ * qi + zi_ * qr
-                            ar += qr * b2[i]
-                            ai += qi * b2[i]
-                            qr, qi = zr_ * qr - zi_ * qi + f2, zr_ * qi + zi_ * qr
-                            ar += qr * b1[i]
-                            ai += qi * b1[i]
-                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
-                            ar += qr * b0[i]
-                            ai += qi * b0[i]
-                            qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
-                            ar += qr * er[i] - qi * ei[i]
-                            ai += qr * ei[i] + qi * er[i]
-                            er[i] = ar if abs(ar) >= TINY else 0.0
-                            ei[i] = ai if abs(ai) >= TINY else 0.0
+                        modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei)
                     else:
                         _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
             x = xs[nn - 1]
