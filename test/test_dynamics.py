@@ -248,9 +248,8 @@ def test_backlash_against_solve_ivp_with_events(gearset):
         assert err < 1e-8, key
 
 
-def test_modal_oscillators_against_solve_ivp(gearset):
-    gs = gearset.with_model(backlash=50e-6)
-    model = build_model(gs, modal=modes(3))
+def near_resonance_with_reference(model):
+    """Run 250 steps at 6100.3 rpm (contact loss) and solve_ivp on them: (block, reference)."""
     n = 250
     speed = np.full(n, 6100.3 * math.pi / 30)
     torque = np.full(n, 89.5)
@@ -259,6 +258,13 @@ def test_modal_oscillators_against_solve_ivp(gearset):
     state.reset(torque=89.5)
     ref = solve_reference(model, state, torque, speed, rtol=1e-10)
     assert np.any(block.contact == 0)
+    return block, ref
+
+
+def test_modal_oscillators_against_solve_ivp(gearset):
+    gs = gearset.with_model(backlash=50e-6)
+    model = build_model(gs, modal=modes(3))
+    block, ref = near_resonance_with_reference(model)
     err = np.max(np.abs(block.modal_q - ref['modal_q']), axis=0) / np.max(
         np.abs(ref['modal_q']), axis=0)
     assert np.all(err < 1e-6), err
@@ -284,14 +290,7 @@ def test_many_modes_through_resonance_against_solve_ivp(gearset, interpolation):
     # across participation intervals, stiffness breakpoints and contact events (pieces).
     gs = gearset.with_model(backlash=50e-6, n_modes=22)
     model = build_model(gs, modal=wide_modes(22, interpolation))
-    n = 250
-    speed = np.full(n, 6100.3 * math.pi / 30)
-    torque = np.full(n, 89.5)
-    block, _ = run(model, torque, speed, torque=89.5)
-    state = DynamicsState(model)
-    state.reset(torque=89.5)
-    ref = solve_reference(model, state, torque, speed, rtol=1e-10)
-    assert np.any(block.contact == 0)
+    block, ref = near_resonance_with_reference(model)
     f_err = np.max(np.abs(block.force_dynamic - ref['force_dynamic'])) / np.max(
         np.abs(ref['force_dynamic']))
     assert f_err < 1e-6, f_err

@@ -132,13 +132,8 @@ def test_square_wave_pairs_equal_todays_kernel(gearset, backlash):
         assert np.all(spring[d < 0.0] <= 0.0) and np.all(spring[d > 0.0] >= 0.0)
 
 
-def test_relief_extended_contact_series_compliance_against_solve_ivp(gearset):
-    # 3 slots, linear tip relief, tip-corner gaps, c_s, 20 um backlash, 3 modes driven by each
-    # pair's force at its own participation: near the resonance with separations.
-    gs = gearset.with_model(stiffness_model='square_wave', backlash=20e-6)
-    table = relief_table(gs, series=1e-9)
-    base = build_model(gs, modal=modes(3))
-    model = with_pairs(base, table, synthetic_participation(table, 3))
+def near_resonance_against_reference(gs, model):
+    """Run 160 steps near the resonance (5800 rpm, torque ripple) against solve_ivp; return."""
     torque, speed = run_inputs(gs, 160, 5800.0, ripple=1.3, f_ripple=1500.0)
     st = DynamicsState(model)
     st.reset(torque=torque[0], phase=0.3)
@@ -147,6 +142,17 @@ def test_relief_extended_contact_series_compliance_against_solve_ivp(gearset):
     block = advance(model, st, torque, speed)
     ref = solve_pair_reference(model, ref_state, torque, speed)
     compare(block, ref, 2e-8)
+    return block
+
+
+def test_relief_extended_contact_series_compliance_against_solve_ivp(gearset):
+    # 3 slots, linear tip relief, tip-corner gaps, c_s, 20 um backlash, 3 modes driven by each
+    # pair's force at its own participation: near the resonance with separations.
+    gs = gearset.with_model(stiffness_model='square_wave', backlash=20e-6)
+    table = relief_table(gs, series=1e-9)
+    base = build_model(gs, modal=modes(3))
+    model = with_pairs(base, table, synthetic_participation(table, 3))
+    block = near_resonance_against_reference(gs, model)
     # The table's features are exercised: extended contact, entering/leaving pairs, loss.
     touching = np.abs(block.pair_force) > 0.0
     assert np.any(touching[:, 0]) and np.any(touching.sum(axis=1) == 1)
@@ -163,14 +169,7 @@ def test_ltca_table_many_modes_against_solve_ivp(gearset):
     ms = ModalSet(np.linspace(1600.0, 9000.0, 22), np.full(22, 0.02), np.arange(8) / 8.0,
                   np.full((22, 8), 0.3))
     model = with_pairs(build_model(gs, modal=ms), table, synthetic_participation(table, 22))
-    torque, speed = run_inputs(gs, 160, 5800.0, ripple=1.3, f_ripple=1500.0)
-    st = DynamicsState(model)
-    st.reset(torque=torque[0], phase=0.3)
-    ref_state = DynamicsState(model)
-    ref_state.reset(torque=torque[0], phase=0.3)
-    block = advance(model, st, torque, speed)
-    ref = solve_pair_reference(model, ref_state, torque, speed)
-    compare(block, ref, 2e-8)
+    near_resonance_against_reference(gs, model)
 
 
 def test_pairs_block_size_invariance_bit_identical(gearset):
