@@ -51,16 +51,14 @@ def main(argv=None):
     if n_modes < 1:
         print(f'gear_twin_precompute: --modes {n_modes}: must be >= 1', file=sys.stderr)
         return 2
-    threads = args.threads
-    if threads != 'auto':
-        try:
-            threads = int(threads)
-        except ValueError:
-            threads = 0
-        if threads < 1:
-            print(f'gear_twin_precompute: --threads {args.threads}: allowed auto or an'
-                  ' integer >= 1 (MKL threads of the cyclic harmonics)', file=sys.stderr)
-            return 2
+    try:
+        # checked here, resolved ('auto') by build_cyclic_basis when the solve starts
+        threads = args.threads if args.threads == 'auto' else eigen.resolve_threads(
+            int(args.threads))
+    except ValueError:
+        print(f'gear_twin_precompute: --threads {args.threads}: allowed auto or an'
+              ' integer >= 1 (MKL threads of the cyclic harmonics)', file=sys.stderr)
+        return 2
     want = fe_hash(gearset, args.preset, args.order, n_modes)
     from pathlib import Path
     out = Path(args.out)
