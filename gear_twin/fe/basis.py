@@ -13,17 +13,31 @@ density, the centre distance, the mesh preset and element order, the number of m
 contact positions, and the file format version. ``modal_damping`` is not an FE result: it is
 stored from the config at build time and replaced by the given gear set's
 ``damping.modal_damping_ratio`` when ``load_basis`` receives one.
+
+The mesh-stiffness curve and load shares (``phase_grid``, ``mesh_stiffness``, ``load_share``) are
+not FE results either: they are the FE compliance with the load-dependent flank contact at one
+load, the rated normal force F_bn of the config at build time, recorded as ``design_load`` (N).
+The rating is left out of the hash, so a basis serves every rating: ``load_basis`` with a gear set
+(and every model-layer user, ``mesh_stiffness.basis_at_rated_load``) recomputes the curve from
+the stored compliance at the gear set's own F_bn when it differs, with a logged warning. A file
+written before ``design_load`` existed loads with ``design_load = NaN`` (unknown): its curve is
+recomputed the same way wherever a gear set is known, never used as if it were at the gear
+set's load; the warning names the file, the field and the rebuild command that records it. The
+stored compliance is all the curve needs, so rejecting such a file would only cost an FE
+rebuild for the same numbers.
 """
 
 from dataclasses import asdict, dataclass, fields, replace
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 import struct
 import zipfile
 import zlib
 
+from gear_twin.model.mesh_stiffness import basis_at_rated_load
 import numpy as np
 
 FORMAT_VERSION = 1
@@ -92,6 +106,7 @@ class ModalBasis:
     gearset_hash: str                # params.config_hash of the whole config at build time
     software: str                    # JSON
     mesh_stats: str                  # JSON
+    design_load: float = math.nan    # N, F_bn of mesh_stiffness / load_share; NaN unknown
 
     @property
     def n_modes(self):
@@ -160,11 +175,14 @@ def _fail(path, what, config='<yaml>'):
 def save_basis(path, basis):
     """Write basis to path (.npz, compressed) atomically; validate it first."""
     path = Path(path)
-    _validate(path, {f.name: getattr(basis, f.name) for f in fields(basis)})
+    data = {f.name: getattr(basis, f.name) for f in fields(basis)}
+    _validate(path, data)
+    _design_load(path, data['design_load'])
     arrays = {}
     for name, (kind, _) in _SPEC.items():
         arrays[name] = np.asarray(getattr(basis, name), dtype=_DTYPES.get(name, np.float64))
     arrays['format_version'] = np.asarray(int(basis.format_version), dtype=np.int64)
+    arrays['design_load'] = np.asarray(float(basis.design_load), dtype=np.float64)
     for name in _STRINGS:
         arrays[name] = np.asarray(str(getattr(basis, name)))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -220,13 +238,28 @@ def _validate(path, data, config='<yaml>'):
         _fail(path, 'mode_gear / surface_vertex_gear must be 0 (pinion) or 1 (wheel)', config)
 
 
+def _design_load(path, value, config='<yaml>'):
+    """Return design_load as a float: > 0 N, or NaN (unknown); raise BasisError otherwise."""
+    try:
+        load = float(np.asarray(value, dtype=np.float64).reshape(()))
+    except (TypeError, ValueError) as exc:
+        _fail(path, f'design_load must be one number (N), not {value!r} ({exc})', config)
+    if not (math.isnan(load) or (math.isfinite(load) and load > 0.0)):
+        _fail(path, f'design_load = {load!r} N: must be > 0 (or NaN: unknown)', config)
+    return load
+
+
 def load_basis(path, gearset=None, preset=None, order=None, config='<yaml>'):
     """
     Load and validate a modal-basis file; return a ModalBasis.
 
     With gearset, the file's config_hash must equal fe_hash(gearset, preset, order, ...) where
-    preset, order and the contact count default to those recorded in the file, and modal_damping
-    is taken from gearset.damping. config names the YAML in error messages.
+    preset, order and the contact count default to those recorded in the file, modal_damping
+    is taken from gearset.damping, and the curve (phase_grid, mesh_stiffness, load_share) is at
+    the gear set's rated load (``basis_at_rated_load``: recomputed from the stored compliance,
+    with a logged warning, when the file's design_load differs or is missing). A file without
+    design_load (written before the field) gives design_load = NaN. config names the YAML in
+    error messages.
     """
     path = Path(path)
     if not path.is_file():
@@ -240,6 +273,7 @@ def load_basis(path, gearset=None, preset=None, order=None, config='<yaml>'):
                 _fail(path, f'missing array(s) {", ".join(missing)}', config)
             for key in list(_SPEC) + ['format_version'] + list(_STRINGS):
                 data[key] = npz[key]
+            data['design_load'] = npz['design_load'] if 'design_load' in npz.files else np.nan
     except BasisError:
         raise
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zipfile.LargeZipFile,
@@ -255,7 +289,9 @@ def load_basis(path, gearset=None, preset=None, order=None, config='<yaml>'):
     if version != FORMAT_VERSION:
         _fail(path, f'format_version {version}, this gear_twin reads {FORMAT_VERSION}', config)
     _validate(path, data, config)
-    basis = ModalBasis(**{k: data[k] for k in _SPEC}, format_version=version, **strings)
+    design_load = _design_load(path, data['design_load'], config)
+    basis = ModalBasis(**{k: data[k] for k in _SPEC}, format_version=version, **strings,
+                       design_load=design_load)
     if gearset is not None:
         want = fe_hash(gearset, preset or stats.get('preset'),
                        order or stats.get('order'), None, int(data['s_grid'].size))
@@ -265,4 +301,8 @@ def load_basis(path, gearset=None, preset=None, order=None, config='<yaml>'):
                         ' n_modes changed)', config)
         damping = np.full(basis.n_modes, gearset.damping.modal_damping_ratio)
         basis = replace(basis, modal_damping=damping)
+        note = '' if not math.isnan(design_load) else (
+            '; the numbers are right, rebuilding records design_load and ends this warning: '
+            + REBUILD.format(config=config, path=path) + ' --force')
+        basis = basis_at_rated_load(gearset, basis, source=str(path), note=note)
     return basis

@@ -225,6 +225,7 @@ def build_cyclic_basis(gearset, preset='medium', order=2, n_modes=None, solver='
         format_version=FORMAT_VERSION,
         config_hash=fe_hash(gearset, preset, order, n_modes, s_count),
         gearset_hash=config_hash(gearset), software=json.dumps(_versions()),
+        design_load=contact_load,
         mesh_stats=json.dumps(stats, default=float))
     report = dict(stats)
     if keep:

@@ -173,6 +173,7 @@ def build_basis(gearset, preset='medium', order=2, n_modes=None, solver='pardiso
             surface_vm_unit=unit.surface_vm_unit, format_version=FORMAT_VERSION,
             config_hash=fe_hash(gearset, preset, order, n_modes, mesh.s_grid.size),
             gearset_hash=config_hash(gearset), software=json.dumps(_versions()),
+            design_load=contact_load,
             mesh_stats='')
     finally:
         prog.close()

@@ -9,7 +9,10 @@ Static unit-load solutions of the constrained FE model and what follows from the
   compliance matrices of both gears in series with a contact compliance, load shared between the
   pairs in double contact by compatibility of deflection (both pairs sit on the same line of
   action, so they deflect by the same mesh deflection); ``loaded_mesh_stiffness_curve`` with the
-  load-dependent flank contact at a load, ``rated_mesh_stiffness_curve`` the basis's curve.
+  load-dependent flank contact at a load, ``rated_mesh_stiffness_curve`` the basis's curve. This
+  is pure math on the stored compliance, so it lives in ``gear_twin.model.mesh_stiffness``
+  (``compliance_curve`` ...), where a basis's curve is recomputed for another rating; the names
+  here are the same functions.
 
 Tooth + body deflection at a contact point is measured where the line of action crosses the tooth
 centre line (half the tooth thickness below the loaded flank, on the same line of action): it has
@@ -23,7 +26,9 @@ from dataclasses import dataclass
 
 from gear_twin.fe.assembly import (element_order, max_principal, nodal_stress, shape_functions,
                                    von_mises)
-from gear_twin.model.tooth_contact import CONTACT_LOAD_FLOOR, LineContact, rated_normal_force
+from gear_twin.model.mesh_stiffness import (  # noqa: F401 (the FE names of the model's math)
+    compliance_curve as mesh_stiffness_curve, loaded_mesh_stiffness_curve, MeshStiffnessCurve,
+    rated_mesh_stiffness_curve)
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
@@ -97,104 +102,6 @@ def hertz_compliance(material, face_width):
     """
     e, nu = material.youngs_modulus, material.poisson_ratio
     return 4.0 * (1.0 - nu ** 2) / (np.pi * e * face_width)
-
-
-@dataclass(frozen=True)
-class MeshStiffnessCurve:
-    """FE mesh stiffness over one mesh cycle."""
-
-    phase: np.ndarray          # (P,) mesh phase in [0, 1)
-    stiffness: np.ndarray      # (P,) N/m
-    load_share: np.ndarray     # (P, 2) fraction carried by pair j = 0, 1
-
-    @property
-    def mean(self):
-        """Mean mesh stiffness over the cycle (N/m)."""
-        return float(np.mean(self.stiffness))
-
-
-def mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact, hertz,
-                         n_phase=200):
-    """
-    Mesh stiffness and load sharing over one mesh cycle.
-
-    s_grid (S,) m ascending over 0..g_alpha; compliance (S, 2) m/N: deflection along the line of
-    action of gear g's tooth + body at s under a unit normal force at s; cross (S, 2) m/N: the
-    deflection at s - p_b (the pair behind, on the neighbouring tooth) under the unit force at s
-    (NaN where s - p_b < 0). hertz: contact compliance of one pair (m/N).
-    Pairs at s_j = (phi + j) p_b share the load so that both deflect equally:
-    C F = delta 1, sum F = 1, k = 1^T C^-1 1.
-    """
-    s_grid = np.asarray(s_grid, dtype=float)
-    phase = np.arange(n_phase) / n_phase
-    comp = np.asarray(compliance, dtype=float).sum(axis=1) + hertz
-    crs = np.nan_to_num(np.asarray(cross, dtype=float), nan=0.0).sum(axis=1)
-    s0 = phase * base_pitch
-    s1 = s0 + base_pitch
-    c00 = np.interp(s0, s_grid, comp)
-    k = 1.0 / c00
-    share = np.zeros((n_phase, 2))
-    share[:, 0] = 1.0
-    two = s1 <= path_of_contact * (1.0 + 1e-12)
-    c11 = np.interp(s1[two], s_grid, comp)
-    c01 = np.interp(s1[two], s_grid, crs)        # deflection at s0 under the load at s1
-    det = c00[two] * c11 - c01 ** 2
-    f0 = (c11 - c01) / det
-    f1 = (c00[two] - c01) / det
-    k[two] = f0 + f1
-    share[two, 0] = f0 / (f0 + f1)
-    share[two, 1] = f1 / (f0 + f1)
-    return MeshStiffnessCurve(phase=phase, stiffness=k, load_share=share)
-
-
-def loaded_mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact, contact,
-                                load, n_phase=200, floor=CONTACT_LOAD_FLOOR, tol=1e-12,
-                                max_iter=100):
-    """
-    Mesh stiffness curve at a load, with a load-dependent contact compliance (a fixed point).
-
-    contact(s, F): secant contact compliance (m/N) of a pair at s under F (N), e.g.
-    ``gear_twin.model.tooth_contact.LineContact.compliance``; load: the normal force (N). Each
-    grid position gets the contact compliance at the load it carries in ``mesh_stiffness_curve``
-    (load x share of its pair: pair 0 below one base pitch, pair 1 above), floored at
-    ``floor`` x load as the LTCA's pair table does; iterated until the shares move by <= tol.
-    The same FE compliance and contact as the LTCA (``tooth_contact.ltca``) on the theoretical
-    path, without extended contact or relief: the ``tabulated`` stiffness model's curve.
-    """
-    s_grid = np.asarray(s_grid, dtype=float)
-    if not (np.isfinite(load) and load > 0.0):
-        raise ValueError(f'loaded_mesh_stiffness_curve: load = {load!r} N, must be > 0')
-    first = s_grid < base_pitch
-    share = np.ones(s_grid.size)
-    for _ in range(max_iter):
-        c = contact(s_grid, load * np.maximum(share, floor))
-        curve = mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact, c,
-                                     n_phase=n_phase)
-        new = np.where(first,
-                       np.interp(s_grid / base_pitch, curve.phase, curve.load_share[:, 0]),
-                       np.interp(s_grid / base_pitch - 1.0, curve.phase, curve.load_share[:, 1]))
-        if np.max(np.abs(new - share)) <= tol:
-            return curve
-        share = new
-    raise RuntimeError(f'loaded_mesh_stiffness_curve: load shares not converged to {tol:g} in '
-                       f'{max_iter} iterations')
-
-
-def rated_mesh_stiffness_curve(gearset, geom, s_grid, compliance, cross):
-    """
-    Return the basis's FE mesh-stiffness curve: ``loaded_mesh_stiffness_curve`` at the rated load.
-
-    The flank contact is the LTCA's (``tooth_contact.LineContact``, plane strain), so the
-    ``tabulated`` stiffness model and ``ltca`` share one FE compliance and one contact law.
-    The curve is that of the rated load of the config the basis is computed from (the FE hash
-    leaves the rating out, so a basis serves every rating; the ``ltca`` model re-solves at the
-    gear set's own load). Returns (curve, the rated normal force (N)).
-    """
-    load = rated_normal_force(gearset, geom)
-    curve = loaded_mesh_stiffness_curve(s_grid, compliance, cross, geom.base_pitch,
-                                        geom.path_of_contact,
-                                        LineContact.of(gearset, geom).compliance, load)
-    return curve, float(load)
 
 
 # ---------------------------------------------------------------------------------------------

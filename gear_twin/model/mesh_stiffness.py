@@ -20,9 +20,19 @@ single level is c' b (one pair near the pitch point carries the load) and its do
 + 0.25), equals ISO's c_gamma_alpha exactly for any eps_alpha, and the double/single ratio 1.75
 (< 2, because the two pairs in double contact sit near tip and root where each is more
 compliant) is in the range FE and measurements show for standard spur teeth.
+
+The FE curve (``tabulated``) from the compliance an FE basis stores: ``compliance_curve`` shares
+the load between the pairs in double contact by compatibility of deflection (both on the same
+line of action) with a given contact compliance; ``loaded_mesh_stiffness_curve`` is its fixed
+point with the load-dependent flank contact at a load, ``rated_mesh_stiffness_curve`` that at a
+gear set's rated F_bn (what ``gear_twin_precompute`` stores). The rating is not an FE input, so a
+basis serves every rating: ``basis_at_rated_load`` gives the basis with its curve and load shares
+at the gear set's own load, recomputed from the stored compliance when the basis's
+``design_load`` differs or is unknown.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+import logging
 import math
 
 from gear_twin.model.geometry import pair_geometry
@@ -35,6 +45,10 @@ THEORETICAL_CORRECTION = 0.8        # C_M (-)
 ISO_STIFFNESS_UNIT = 1e9            # 1 N/(mm um) in N/m^2
 DOUBLE_TO_SINGLE = 1.75             # square-wave double/single level ratio (see module doc)
 STAIRCASE_TOLERANCE = 5e-3          # staircase level within this fraction of the mean stiffness
+DESIGN_LOAD_TOLERANCE = 1e-12       # a basis's curve is at the gear set's load within this (rel.)
+
+_LOG = logging.getLogger(__name__)
+_NOTED = set()                      # (source, stored load, load) already logged
 
 
 @dataclass(frozen=True)
@@ -294,9 +308,152 @@ def mesh_stiffness_curve(gearset, geom=None, iso=None, basis=None):
     if kind == 'ltca':
         from gear_twin.model.tooth_contact import equivalent_curve
         return equivalent_curve(gearset, geom, basis)
+    basis = basis_at_rated_load(gearset, basis, geom)
     phase = getattr(basis, 'phase_grid', None)
     k = getattr(basis, 'mesh_stiffness', None)
     if phase is None or k is None:
         raise ValueError("model.stiffness_model = 'tabulated': needs a basis with phase_grid and"
                          ' mesh_stiffness (run gear_twin_precompute), or choose square_wave')
     return tabulated_curve(phase, k)
+
+
+# ---------------------------------------------------------------------------------------------
+# The FE curve from a basis's compliance (the ``tabulated`` model)
+
+@dataclass(frozen=True)
+class MeshStiffnessCurve:
+    """FE mesh stiffness over one mesh cycle."""
+
+    phase: np.ndarray          # (P,) mesh phase in [0, 1)
+    stiffness: np.ndarray      # (P,) N/m
+    load_share: np.ndarray     # (P, 2) fraction carried by pair j = 0, 1
+
+    @property
+    def mean(self):
+        """Mean mesh stiffness over the cycle (N/m)."""
+        return float(np.mean(self.stiffness))
+
+
+def compliance_curve(s_grid, compliance, cross, base_pitch, path_of_contact, hertz, n_phase=200):
+    """
+    Mesh stiffness and load sharing over one mesh cycle.
+
+    s_grid (S,) m ascending over 0..g_alpha; compliance (S, 2) m/N: deflection along the line of
+    action of gear g's tooth + body at s under a unit normal force at s; cross (S, 2) m/N: the
+    deflection at s - p_b (the pair behind, on the neighbouring tooth) under the unit force at s
+    (NaN or 0 where s - p_b < 0). hertz: contact compliance of one pair (m/N), a scalar or (S,).
+    Pairs at s_j = (phi + j) p_b share the load so that both deflect equally:
+    C F = delta 1, sum F = 1, k = 1^T C^-1 1.
+    """
+    s_grid = np.asarray(s_grid, dtype=float)
+    phase = np.arange(n_phase) / n_phase
+    comp = np.asarray(compliance, dtype=float).sum(axis=1) + hertz
+    crs = np.nan_to_num(np.asarray(cross, dtype=float), nan=0.0).sum(axis=1)
+    s0 = phase * base_pitch
+    s1 = s0 + base_pitch
+    c00 = np.interp(s0, s_grid, comp)
+    k = 1.0 / c00
+    share = np.zeros((n_phase, 2))
+    share[:, 0] = 1.0
+    two = s1 <= path_of_contact * (1.0 + 1e-12)
+    c11 = np.interp(s1[two], s_grid, comp)
+    c01 = np.interp(s1[two], s_grid, crs)        # deflection at s0 under the load at s1
+    det = c00[two] * c11 - c01 ** 2
+    f0 = (c11 - c01) / det
+    f1 = (c00[two] - c01) / det
+    k[two] = f0 + f1
+    share[two, 0] = f0 / (f0 + f1)
+    share[two, 1] = f1 / (f0 + f1)
+    return MeshStiffnessCurve(phase=phase, stiffness=k, load_share=share)
+
+
+def loaded_mesh_stiffness_curve(s_grid, compliance, cross, base_pitch, path_of_contact, contact,
+                                load, n_phase=200, floor=None, tol=1e-12, max_iter=100):
+    """
+    Mesh stiffness curve at a load, with a load-dependent contact compliance (a fixed point).
+
+    contact(s, F): secant contact compliance (m/N) of a pair at s under F (N), e.g.
+    ``gear_twin.model.tooth_contact.LineContact.compliance``; load: the normal force (N). Each
+    grid position gets the contact compliance at the load it carries in ``compliance_curve``
+    (load x share of its pair: pair 0 below one base pitch, pair 1 above), floored at
+    ``floor`` x load (default ``tooth_contact.CONTACT_LOAD_FLOOR``) as the LTCA's pair table
+    does; iterated until the shares move by <= tol. The same FE compliance and contact as the
+    LTCA (``tooth_contact.ltca``) on the theoretical path, without extended contact or relief:
+    the ``tabulated`` stiffness model's curve.
+    """
+    if floor is None:
+        from gear_twin.model.tooth_contact import CONTACT_LOAD_FLOOR
+        floor = CONTACT_LOAD_FLOOR
+    s_grid = np.asarray(s_grid, dtype=float)
+    if not (np.isfinite(load) and load > 0.0):
+        raise ValueError(f'loaded_mesh_stiffness_curve: load = {load!r} N, must be > 0')
+    first = s_grid < base_pitch
+    share = np.ones(s_grid.size)
+    for _ in range(max_iter):
+        c = contact(s_grid, load * np.maximum(share, floor))
+        curve = compliance_curve(s_grid, compliance, cross, base_pitch, path_of_contact, c,
+                                 n_phase=n_phase)
+        new = np.where(first,
+                       np.interp(s_grid / base_pitch, curve.phase, curve.load_share[:, 0]),
+                       np.interp(s_grid / base_pitch - 1.0, curve.phase, curve.load_share[:, 1]))
+        if np.max(np.abs(new - share)) <= tol:
+            return curve
+        share = new
+    raise RuntimeError(f'loaded_mesh_stiffness_curve: load shares not converged to {tol:g} in '
+                       f'{max_iter} iterations')
+
+
+def rated_mesh_stiffness_curve(gearset, geom, s_grid, compliance, cross, n_phase=200):
+    """
+    Return (the FE curve at the gear set's rated load, that normal force F_bn (N)).
+
+    ``loaded_mesh_stiffness_curve`` with the LTCA's flank contact (``tooth_contact.LineContact``,
+    plane strain), so the ``tabulated`` stiffness model and ``ltca`` share one FE compliance and
+    one contact law: the curve ``gear_twin_precompute`` stores, and the one
+    ``basis_at_rated_load`` recomputes for another rating.
+    """
+    from gear_twin.model.tooth_contact import LineContact, rated_normal_force
+    load = float(rated_normal_force(gearset, geom))
+    curve = loaded_mesh_stiffness_curve(s_grid, compliance, cross, geom.base_pitch,
+                                        geom.path_of_contact,
+                                        LineContact.of(gearset, geom).compliance, load,
+                                        n_phase=n_phase)
+    return curve, load
+
+
+def basis_at_rated_load(gearset, basis, geom=None, source=None, note=''):
+    """
+    Return basis with its FE curve (phase_grid, mesh_stiffness, load_share) at gearset's load.
+
+    A basis records the normal force its curve was computed at (``design_load``, N; NaN:
+    unknown, e.g. a file written before the field). When that is the gear set's rated F_bn
+    (within DESIGN_LOAD_TOLERANCE) the basis itself is returned; otherwise a copy with the curve
+    recomputed from its stored compliance and cross compliance (``rated_mesh_stiffness_curve``,
+    the precompute's function on the precompute's data: the same numbers to rounding) and
+    design_load = F_bn, logged once per (source, loads) as a warning naming both loads. An
+    object without a ``design_load`` attribute (a hand-made curve table) and None are returned
+    as given. source names the basis in the log (default its config_hash); note is appended.
+    """
+    stored = getattr(basis, 'design_load', None)
+    if basis is None or stored is None:
+        return basis
+    from gear_twin.model.tooth_contact import rated_normal_force
+    geom = geom if geom is not None else pair_geometry(gearset)
+    stored = float(stored)
+    load = float(rated_normal_force(gearset, geom))
+    if math.isclose(stored, load, rel_tol=DESIGN_LOAD_TOLERANCE, abs_tol=0.0):
+        return basis
+    curve, load = rated_mesh_stiffness_curve(gearset, geom, basis.s_grid, basis.compliance,
+                                             basis.cross_compliance,
+                                             n_phase=np.asarray(basis.phase_grid).size)
+    name = source or f'FE basis {getattr(basis, "config_hash", "?")}'
+    key = (name, repr(stored), repr(load))
+    if key not in _NOTED:
+        _NOTED.add(key)
+        was = (f'its curve is at {stored:.6g} N' if math.isfinite(stored) else
+               'it does not record the load of its curve (no design_load)')
+        _LOG.warning(f'{name}: {was}; the tabulated mesh stiffness and load shares are'
+                     f' recomputed from its compliance at the gear set\'s rated normal force'
+                     f' F_bn = {load:.6g} N (mean {curve.mean:.6g} N/m){note}')
+    return replace(basis, phase_grid=curve.phase, mesh_stiffness=curve.stiffness,
+                   load_share=curve.load_share, design_load=load)

@@ -19,6 +19,9 @@ between the pairs like the load (exact in single contact, where the root stress 
 Contact stress: Hertz line contact at each contact point, curvature radii = roll distances
 T1Y, T2Y (involute), sigma_H = max_j sqrt(w_j F E* / (pi b R_j)).
 
+The load shares w_j are the basis's FE shares at the gear set's rated load (recomputed from the
+stored compliance when the basis was built at another rating: mesh_stiffness.basis_at_rated_load).
+
 Without a basis the unit solutions are the ISO 6336-3 method B nominal stresses with the load
 at each contact point (iso6336.root_stress_per_newton) and the pairs share the load equally in
 double contact (the square-wave stiffness has equal pair stiffness); there are no body modes.
@@ -33,6 +36,7 @@ import math
 
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.iso6336 import root_stress_per_newton
+from gear_twin.model.mesh_stiffness import basis_at_rated_load
 import numba
 import numpy as np
 
@@ -137,9 +141,11 @@ def basis_tables(gearset, basis, n_modes=None, model=None, points=TABLE_POINTS):
 
     n_modes: body modes kept (default gearset.model.n_modes, at most the basis's). With the
     dynamics model given, its ModalSet participation P_i(phi) is used for the static
-    correction so that it matches the force that drives q exactly.
+    correction so that it matches the force that drives q exactly. The load shares are the
+    basis's at the gear set's rated load (mesh_stiffness.basis_at_rated_load).
     """
     geom = pair_geometry(gearset)
+    basis = basis_at_rated_load(gearset, basis, geom)
     split = geom.contact_ratio - 1.0
     n_a = points if split > 1e-6 else 0
     phase = _table_phase(split, n_a, points)
@@ -295,8 +301,10 @@ def von_mises_field(gearset, basis, phase, force, gear=0):
     Superposes w_j F vm_unit(s_j) of the pairs in contact on gear gear's vertices (scalar
     superposition of the two unit fields: exact in single contact, an upper bound in double
     contact). Dynamic amplification enters through the force F (no modal stress tensors).
+    The load shares are the basis's at the gear set's rated load (basis_at_rated_load).
     """
     geom = pair_geometry(gearset)
+    basis = basis_at_rated_load(gearset, basis, geom)
     ph = float(np.mod(phase, 1.0))
     s_grid = np.asarray(basis.s_grid, dtype=float)
     vm = np.asarray(basis.surface_vm_unit)[:, gear, :]       # (S, V)

@@ -30,6 +30,7 @@ from gear_twin.model.dynamics import (_kernel, advance, build_model, DynamicsSta
 from gear_twin.model.fatigue import (_damage_update, _rate_life, cycle_buffers, SNCurve,
                                      ToothDamage)
 from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.mesh_stiffness import basis_at_rated_load
 from gear_twin.model.pair_stress import estimate_pairs, pair_stress_tables
 from gear_twin.model.resonance import campbell, modes_of, ResonanceChecker
 from gear_twin.model.stress import _estimate, estimate, make_tables, von_mises_field
@@ -99,9 +100,10 @@ def modal_set_from_basis(gearset, basis, geom=None):
     (not spread over a grid cell) and P never leaves the range of its samples; the stress
     tables (np.interp of the same samples) see the same P. Nodes that linear interpolation
     does not need (within PARTICIPATION_TOLERANCE) are dropped: each one costs the dynamics a
-    kink.
+    kink. The load shares are the basis's at the gear set's rated load (basis_at_rated_load).
     """
     geom = geom or pair_geometry(gearset)
+    basis = basis_at_rated_load(gearset, basis, geom)
     grid = np.asarray(basis.phase_grid, dtype=float)
     grid_share = np.array(basis.load_share, dtype=float)
     split = geom.contact_ratio - 1.0
@@ -141,15 +143,18 @@ class Twin:
     Twin(gearset, basis=None): with a ModalBasis, root stress comes from the FE unit-load
     solutions with the mode-acceleration correction and the body modes are integrated by the
     dynamics; without one, stress comes from the ISO 6336 nominal formulas scaled by the
-    instantaneous mesh force and there are no body modes.
+    instantaneous mesh force and there are no body modes. A basis built at another rating is
+    used with its curve and load shares at this gear set's (``basis_at_rated_load``).
     """
 
     def __init__(self, gearset, basis=None, band=0.10, harmonics=4,
                  damage_time_constant=DAMAGE_RATE_TIME_CONSTANT):
         """Build the model, the stress tables, the fatigue counters and the resonance check."""
         self.gearset = gearset
-        self.basis = basis
         self.geom = pair_geometry(gearset)
+        # the basis's curve and load shares at this gear set's rating (once, for every user)
+        basis = basis_at_rated_load(gearset, basis, self.geom)
+        self.basis = basis
         modal = None
         if basis is not None and gearset.model.n_modes > 0:
             modal = modal_set_from_basis(gearset, basis, self.geom)
