@@ -10,6 +10,7 @@ from gear_twin.fe.precompute import build_basis
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import config_path
+from gear_twin.model.tooth_contact import rated_normal_force
 import numpy as np
 import pytest
 
@@ -35,7 +36,8 @@ def _synthetic(gearset, n=3, s=5, p=8, v=6):
         format_version=gb.FORMAT_VERSION,
         config_hash=gb.fe_hash(gearset, 'coarse', 2, n, s), gearset_hash='x',
         software=json.dumps({'numpy': np.__version__}),
-        mesh_stats=json.dumps({'preset': 'coarse', 'order': 2}))
+        mesh_stats=json.dumps({'preset': 'coarse', 'order': 2}),
+        design_load=rated_normal_force(gearset))
 
 
 @pytest.fixture(scope='module')
@@ -148,6 +150,10 @@ def test_coarse_basis_end_to_end(coarse, gearset):
     geom = pair_geometry(gearset)
     loaded = gb.load_basis(path, gearset.with_model(n_modes=8), preset='coarse', order=2)
     assert loaded.n_modes == 8
+    # the full-ring path records the load of its curve too (and the file keeps it)
+    assert b.design_load == pytest.approx(rated_normal_force(gearset, geom), rel=1e-15)
+    assert loaded.design_load == b.design_load
+    np.testing.assert_array_equal(loaded.mesh_stiffness, b.mesh_stiffness)
     assert np.all(np.diff(b.frequencies) >= 0.0) and 500.0 < b.frequencies[0] < 20000.0
     assert report['residual_mass'] < 1e-9 and report['residual_stiffness'] < 1e-8
     # Mass of the meshed pair against the blank mass of the geometry module (teeth included).

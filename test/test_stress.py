@@ -14,6 +14,7 @@ from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.params import load_gearset
 from gear_twin.model.resources import default_gearset_path
 from gear_twin.model.stress import basis_tables, estimate, iso_tables, von_mises_field
+from gear_twin.model.tooth_contact import rated_normal_force
 import numpy as np
 import pytest
 import scipy.linalg
@@ -89,7 +90,7 @@ def beam_basis(gearset, n_keep=None, **kw):
         surface_mode_shapes=np.zeros((2 * n, v, 3), dtype=np.float32),
         surface_vm_unit=np.repeat(unit[:, :, None], v, axis=2).astype(np.float32),
         format_version=1, config_hash='beam', gearset_hash='beam', software='{}',
-        mesh_stats='{}')
+        mesh_stats='{}', design_load=rated_normal_force(gearset, geom))   # shares as given
     return basis, a_of, p
 
 

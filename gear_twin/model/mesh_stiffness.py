@@ -453,7 +453,7 @@ def basis_at_rated_load(gearset, basis, geom=None, source=None, note=''):
         was = (f'its curve is at {stored:.6g} N' if math.isfinite(stored) else
                'it does not record the load of its curve (no design_load)')
         _LOG.warning(f'{name}: {was}; the tabulated mesh stiffness and load shares are'
-                     f' recomputed from its compliance at the gear set\'s rated normal force'
+                     f" recomputed from its compliance at the gear set's rated normal force"
                      f' F_bn = {load:.6g} N (mean {curve.mean:.6g} N/m){note}')
     return replace(basis, phase_grid=curve.phase, mesh_stiffness=curve.stiffness,
                    load_share=curve.load_share, design_load=load)
