@@ -54,7 +54,7 @@ def test_static_deflection_piecewise_linear_against_bisection(geom_iso):
     geom, iso = geom_iso
     base = square_wave_pairs(geom, iso)
     r = np.array(base.separation)
-    r[0, 0, 0] = [2e-6, 1e-6]          # relief on pair 0 in double contact
+    r[0, 0, 0] = [2e-6, 1.3e-6, 1e-6]  # relief on pair 0 in double contact (start, mid, end)
     table = PairTable(base.phase, base.stiffness, r, base.position, base.tooth_offset,
                       base.base_pitch, base.path_of_contact, 38, 65)
     for force in (100.0, 1671.4, 2e4):
@@ -65,9 +65,21 @@ def test_static_deflection_piecewise_linear_against_bisection(geom_iso):
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if table.mesh_force(mid, 0.25) < force else (lo, mid)
         assert d == pytest.approx(0.5 * (lo + hi), rel=1e-12)
-    # Separation is linear inside the cell: at phase 0.25 of the cell [0, eps - 1).
-    w = 0.25 / (geom.contact_ratio - 1.0)
-    assert table.separation_at(0.25)[0] == pytest.approx(2e-6 - 1e-6 * w, rel=1e-14)
+    # Separation is the quadratic through the cell's start, middle and end values: at phase
+    # 0.25 of the cell [0, eps - 1) against numpy's fit through the same three points.
+    width = geom.contact_ratio - 1.0
+    fit = np.polyfit([0.0, 0.5 * width, width], [2e-6, 1.3e-6, 1e-6], 2)
+    assert table.separation_at(0.25)[0] == pytest.approx(np.polyval(fit, 0.25), rel=1e-13)
+    # The kernel's coefficients (r0 + r1 u + r2 u^2) are the same quadratic.
+    r0, r1, r2 = (a[0, 0, 0] for a in table.separation_coefficients())
+    assert [r2, r1, r0] == pytest.approx(list(fit), rel=1e-12)
+    # A (start, end) table is the linear special case.
+    lin = np.array(base.separation)[..., [0, 2]]
+    lin[0, 0, 0] = [2e-6, 1e-6]
+    linear = PairTable(base.phase, base.stiffness, lin, base.position, base.tooth_offset,
+                       base.base_pitch, base.path_of_contact, 38, 65)
+    assert linear.separation_at(0.25)[0] == pytest.approx(2e-6 - 1e-6 * 0.25 / width,
+                                                          rel=1e-14)
     # Refining keeps every function.
     fine = table.refined(np.linspace(0.01, 0.99, 37))
     probe = np.linspace(0, 1, 999, endpoint=False)

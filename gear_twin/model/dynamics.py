@@ -664,7 +664,7 @@ def advance(model, state, torque, speed):
 
 
 #: Positions of torque and speed in pair_kernel_args (set per call).
-PAIR_TORQUE_ARG, PAIR_SPEED_ARG = 30, 31
+PAIR_TORQUE_ARG, PAIR_SPEED_ARG = 31, 32
 
 
 def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_q):
@@ -675,11 +675,11 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
     args = [model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
             model.pairs.series_compliance, 1.0 / model.base_radius_pinion,
             model.pinion_teeth / (2.0 * math.pi), t['cph'], t['kt'], t['r0t'], t['rst'],
-            t['okt'], t['ste_a'], t['ste_psi'], t['lam_re'], t['lam_im'], t['omega_d'],
+            t['rqt'], t['okt'], t['ste_a'], t['ste_psi'], t['lam_re'], t['lam_im'], t['omega_d'],
             t['p0t'], t['pst'], t['W_re'], t['W_im'], t['Edt_re'], t['Edt_im'], t['nodes'],
             t['C'], t['ifact'], state._st, state._act, state._er, state._ei, torque, speed,
             out, pair_out, contact, modal_q, np.empty(nn), np.empty(nn), np.empty(nn),
-            np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nh), np.empty(nh),
+            np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nh), np.empty(nh),
             np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
             np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm), state._ecache, state._ckey,
             t['tq_re'], t['tq_im'], t['tq_n'], np.zeros((nj + 1, nn)), np.zeros((nj, 2, nn)),
@@ -819,10 +819,8 @@ def _build_pair_tables(model):
     table = model.pairs
     cph = np.concatenate([table.phase, [1.0]])
     width = np.diff(cph)
-    r = table.separation
-    ok = np.isfinite(r[..., 0])
-    r0 = np.where(ok, r[..., 0], 0.0)
-    slope = np.where(ok, (np.where(ok, r[..., 1], 0.0) - r0) / width, 0.0)
+    ok = np.isfinite(table.separation[..., 0])
+    r0, slope, curv = table.separation_coefficients()
     nj, n_p, nm = table.n_slots, table.n_cells, model.n_modes
     p0 = np.zeros((nj, n_p, nm))
     ps = np.zeros((nj, n_p, nm))
@@ -849,6 +847,7 @@ def _build_pair_tables(model):
         tq_n[b] = n_terms
     c = np.ascontiguousarray
     return {'cph': c(cph), 'kt': c(table.stiffness), 'r0t': c(r0), 'rst': c(slope),
+            'rqt': c(curv),
             'okt': c(ok), 'p0t': c(p0), 'pst': c(ps), 'tq_re': c(tq.real), 'tq_im': c(tq.imag),
             'tq_n': tq_n}
 

@@ -9,9 +9,11 @@ with delta = x - e(phi) (STE), the drive set the pairs with delta > r_j, the bac
 with -delta - b > r_j (b the total backlash; with b = 0 the back flank touches as soon as
 delta < -r_j), and the damping c x' acting while any pair touches. Inside a piece (one phase
 cell of the table, a fixed set of touching pairs) this is K x - K e - R(t) + c x' with
-K = sum k_j constant and R linear in time (r_j linear in phase, phase linear in time inside a
-step): the same equation as the single-stiffness kernel (dynamics.py) with one more force
-ramp, solved in closed form. Pieces end at the table's cell boundaries (times from the
+K = sum k_j constant and R quadratic in time (r_j quadratic in phase inside a cell, phase linear
+in time inside a step): the same equation as the single-stiffness kernel (dynamics.py) with a
+quadratic force term, solved in closed form (particular solution px0 + pxs s + pxq s^2).
+A quadratic r_j follows the corner gap and a parabolic relief within 2 nm on cells ~2.5x
+wider than a linear one needs, and the cells a step crosses set the kernel's cost. Pieces end at the table's cell boundaries (times from the
 phase) and where a pair's gap (delta - r_j, or -delta - b - r_j on the back flank) changes sign,
 located by a scan of the 5 Lobatto nodes of the piece (and of each gap's extremum between
 nodes, as in dynamics.py, so a grazing pair is not stepped over) and a safeguarded Newton
@@ -177,7 +179,7 @@ def _ste(ste_a, ste_psi, pa, fbar, s, deriv):
 
 
 @_inline
-def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
+def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, pxq, xh_re, xh_im, omh):
     """
     Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included).
 
@@ -187,8 +189,8 @@ def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
         return (x0 + v0 * s + (0.5 * fa * s * s + ga * s * s * s / 6.0) / m,
                 v0 + (fa * s + 0.5 * ga * s * s) / m)
     e11, e12, e21, e22 = expm_at(ex[0], ex[1], ex[2], ex[3], s)
-    xj = e11 * hx + e12 * hv + px0 + pxs * s
-    vj = e21 * hx + e22 * hv + pxs
+    xj = e11 * hx + e12 * hv + px0 + (pxs + pxq * s) * s
+    vj = e21 * hx + e22 * hv + pxs + 2.0 * pxq * s
     for hh in range(omh.size):
         cs = math.cos(omh[hh] * s)
         sn = math.sin(omh[hh] * s)
@@ -198,53 +200,61 @@ def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, xh_re, xh_im, omh):
 
 
 @_inline
-def _gap(side, delta, rate, ra, rb, s, backlash, f, cs, r0s, r1s):
+def _gap(side, delta, rate, ra, rb, rc, s, backlash, f, cs, r0s, r1s, r2s):
     """
     Gap of a pair (sign: > 0 touching) on the drive (side 1) or back (side -1) flank, and rate.
 
     delta - r~ with the effective separation r~ = f r - c_s R of the touching set (f = 1 + c_s K,
-    R = r0s + r1s s the set's force offset): the sign of delta_p - r with the pair deflection
-    delta_p = (delta + c_s R) / f behind the series compliance c_s.
+    r = ra + rb s + rc s^2 the pair's separation, R = r0s + r1s s + r2s s^2 the set's force
+    offset): the sign of delta_p - r with the pair deflection delta_p = (delta + c_s R) / f
+    behind the series compliance c_s.
     """
+    r = ra + (rb + rc * s) * s
+    dr = rb + 2.0 * rc * s
+    big_r = cs * (r0s + (r1s + r2s * s) * s)
+    big_dr = cs * (r1s + 2.0 * r2s * s)
     if side == 1:
-        return (delta - f * (ra + rb * s) + cs * (r0s + r1s * s), rate - f * rb + cs * r1s)
-    return (-delta - f * (backlash + ra + rb * s) - cs * (r0s + r1s * s),
-            -rate - f * rb - cs * r1s)
+        return delta - f * r + big_r, rate - f * dr + big_dr
+    return -delta - f * (backlash + r) - big_r, -rate - f * dr - big_dr
 
 
 @_inline
-def _sums(act, kk, ra, rb, backlash):
-    """Stiffness K and force offset R = r0s + r1s s (raw, before c_s) of the touching set."""
+def _sums(act, kk, ra, rb, rc, backlash):
+    """Stiffness K, force offset R = r0s + r1s s + r2s s^2 (raw, before c_s) of the set."""
     kc = 0.0
     r0s = 0.0
     r1s = 0.0
+    r2s = 0.0
     for j in range(act.size):
         if act[j] == 1:
             kc += kk[j]
             r0s += kk[j] * ra[j]
             r1s += kk[j] * rb[j]
+            r2s += kk[j] * rc[j]
         elif act[j] == -1:
             kc += kk[j]
             r0s -= kk[j] * (backlash + ra[j])
             r1s -= kk[j] * rb[j]
-    return kc, r0s, r1s
-
-
-@_inline
-def _flank_gap(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, ste_a,
-               ste_psi, pa, fbar, side, raj, rbj, backlash, fser, cs, r0s, r1s):
-    """Gap of a pair flank and its rate at offset sv of a piece (closed form, STE included)."""
-    ea_, eb2_, eb_ = expm_params(kc, ca, m)
-    xm, vm = _state(sv, free, (ea_, eb2_, eb_, kc / m), m, x, v, fa, g1, hx, hv, px0, pxs,
-                    xh_re, xh_im, omh)
-    if ste_a.size > 0:
-        xm -= _ste(ste_a, ste_psi, pa, fbar, sv, False)
-        vm -= _ste(ste_a, ste_psi, pa, fbar, sv, True)
-    return _gap(side, xm, vm, raj, rbj, sv, backlash, fser, cs, r0s, r1s)
+            r2s -= kk[j] * rc[j]
+    return kc, r0s, r1s, r2s
 
 
 @_jit
-def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
+def _flank_gap(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, pxq, xh_re, xh_im, omh,
+               ste_a, ste_psi, pa, fbar, side, raj, rbj, rcj, backlash, fser, cs, r0s, r1s,
+               r2s):
+    """Gap of a pair flank and its rate at offset sv of a piece (closed form, STE included)."""
+    ea_, eb2_, eb_ = expm_params(kc, ca, m)
+    xm, vm = _state(sv, free, (ea_, eb2_, eb_, kc / m), m, x, v, fa, g1, hx, hv, px0, pxs,
+                    pxq, xh_re, xh_im, omh)
+    if ste_a.size > 0:
+        xm -= _ste(ste_a, ste_psi, pa, fbar, sv, False)
+        vm -= _ste(ste_a, ste_psi, pa, fbar, sv, True)
+    return _gap(side, xm, vm, raj, rbj, rcj, sv, backlash, fser, cs, r0s, r1s, r2s)
+
+
+@_jit
+def _classify(act, kk, ra, rb, rc, backlash, cs, delta, s, tol, keep):
     """
     Set every pair's state from the sign of its gaps at offset s (iterated to a fixed point).
 
@@ -252,14 +262,16 @@ def _classify(act, kk, ra, rb, backlash, cs, delta, s, tol, keep):
     changed (the pair of a located event).
     """
     for it in range(act.size + 1):
-        kc, r0s, r1s = _sums(act, kk, ra, rb, backlash)
+        kc, r0s, r1s, r2s = _sums(act, kk, ra, rb, rc, backlash)
         f = 1.0 + cs * kc
         changed = False
         for j in range(act.size):
             if ra[j] == math.inf or j == keep:
                 continue
-            gd, _ = _gap(1, delta, 0.0, ra[j], rb[j], s, backlash, f, cs, r0s, r1s)
-            gb, _ = _gap(-1, delta, 0.0, ra[j], rb[j], s, backlash, f, cs, r0s, r1s)
+            gd, _ = _gap(1, delta, 0.0, ra[j], rb[j], rc[j], s, backlash, f, cs, r0s, r1s,
+                         r2s)
+            gb, _ = _gap(-1, delta, 0.0, ra[j], rb[j], rc[j], s, backlash, f, cs, r0s, r1s,
+                         r2s)
             new = act[j]
             if gd > tol:
                 new = 1
@@ -343,25 +355,25 @@ def _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei):
 
 
 @_jit
-def _after_event(act, kk, ra, rb, backlash, cs, de, h, slot, ev_side):
+def _after_event(act, kk, ra, rb, rc, backlash, cs, de, h, slot, ev_side):
     """Set the pair states after the event of `slot` on flank `ev_side` at offset h."""
     leaving = act[slot] == ev_side
     act[slot] = 0 if leaving else ev_side
-    _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+    _classify(act, kk, ra, rb, rc, backlash, cs, de, h, 0.0, slot)
     if leaving:
         # A pair leaving one flank may touch the other at once (zero backlash).
-        kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
-        gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], h, backlash, 1.0 + cs * kraw, cs,
-                     r0s, r1s)
+        kraw, r0s, r1s, r2s = _sums(act, kk, ra, rb, rc, backlash)
+        gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], rc[slot], h, backlash,
+                     1.0 + cs * kraw, cs, r0s, r1s, r2s)
         if gb > 0.0:
             act[slot] = -ev_side
-            _classify(act, kk, ra, rb, backlash, cs, de, h, 0.0, slot)
+            _classify(act, kk, ra, rb, rc, backlash, cs, de, h, 0.0, slot)
 
 
 @_jit
-def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                 pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s,
-                 dt):
+def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1, hx, hv,
+                 px0, pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar, backlash, fser, cs,
+                 r0s, r1s, r2s, dt):
     """
     Return (offset, slot, side) of the first contact event of the piece (slot -1: none).
 
@@ -383,10 +395,10 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                 side = 1 - 2 * si
                 # Gap on this side: > 0 touching. Current: touching iff act == side.
                 inside = act[j] == side
-                ga_, gra = _gap(side, gscan[0, jn - 1], gscan[1, jn - 1], ra[j],
-                                rb[j], s_lo, backlash, fser, cs, r0s, r1s)
-                gb_, grb = _gap(side, gscan[0, jn], gscan[1, jn], ra[j], rb[j],
-                                s_hi, backlash, fser, cs, r0s, r1s)
+                ga_, gra = _gap(side, gscan[0, jn - 1], gscan[1, jn - 1], ra[j], rb[j],
+                                rc[j], s_lo, backlash, fser, cs, r0s, r1s, r2s)
+                gb_, grb = _gap(side, gscan[0, jn], gscan[1, jn], ra[j], rb[j], rc[j],
+                                s_hi, backlash, fser, cs, r0s, r1s, r2s)
                 crossed = (gb_ < 0.0) if inside else (gb_ > 0.0)
                 e_lo = s_lo
                 e_hi = s_hi
@@ -422,9 +434,9 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                     for it in range(60):
                         sm = 0.5 * (a_lo + a_hi)
                         gm, grm = _flank_gap(sm, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                             pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa,
-                                             fbar, side, ra[j], rb[j], backlash, fser, cs,
-                                             r0s, r1s)
+                                             pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa,
+                                             fbar, side, ra[j], rb[j], rc[j], backlash,
+                                             fser, cs, r0s, r1s, r2s)
                         if (grm < 0.0) == inside:
                             a_lo = sm
                         else:
@@ -432,8 +444,9 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                         if a_hi - a_lo <= 1e-15 * dt:
                             break
                     gm, grm = _flank_gap(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                         pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
-                                         side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
+                                         pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                         side, ra[j], rb[j], rc[j], backlash, fser, cs,
+                                         r0s, r1s, r2s)
                     if (gm >= 0.0) if inside else (gm <= 0.0):
                         continue
                     e_hi = a_lo
@@ -445,8 +458,9 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                 sg = 1.0 if inside else -1.0
                 for it in range(100):
                     gm, grm = _flank_gap(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                         pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
-                                         side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
+                                         pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                         side, ra[j], rb[j], rc[j], backlash, fser, cs,
+                                         r0s, r1s, r2s)
                     g = sg * gm
                     gd = sg * grm
                     if g > 0.0:
@@ -468,8 +482,9 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
                         root = hi
                         break
                     gm, _ = _flank_gap(root, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                       pxs, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
-                                       side, ra[j], rb[j], backlash, fser, cs, r0s, r1s)
+                                       pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
+                                       side, ra[j], rb[j], rc[j], backlash, fser, cs, r0s,
+                                       r1s, r2s)
                     if sg * gm < 0.0:
                         break
                     root = root + 1e-15 * dt * (4 ** it)
@@ -483,10 +498,11 @@ def _first_event(act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa
 
 
 @_jit
-def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, ste_a, ste_psi,
+def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, okt, ste_a,
+                ste_psi,
                 lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes, cmat, ifact,
                 st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
-                xs, vs, svals, ra, rb, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
+                xs, vs, svals, ra, rb, rc, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
                 ecache, ckey, tq_re, tq_im, tq_n, fjn, abm, enode, gscan, gcand):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
@@ -555,18 +571,23 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
             for j in range(nj):
                 kk[j] = kt[cc, j, lev]
                 if okt[cc, j, lev] and kk[j] > 0.0:
-                    ra[j] = r0t[cc, j, lev] + rst[cc, j, lev] * w0
-                    rb[j] = rst[cc, j, lev] * fbar
+                    # r_j = r0 + r1 u + r2 u^2 in the phase u since the cell start,
+                    # u = w0 + fbar s: ra + rb s + rc s^2 in the offset s of the piece.
+                    r2_ = rqt[cc, j, lev]
+                    ra[j] = r0t[cc, j, lev] + (rst[cc, j, lev] + r2_ * w0) * w0
+                    rb[j] = (rst[cc, j, lev] + 2.0 * r2_ * w0) * fbar
+                    rc[j] = r2_ * fbar * fbar
                 else:
                     ra[j] = math.inf
                     rb[j] = 0.0
+                    rc[j] = 0.0
                     act[j] = 0
             if classify:
-                _classify(act, kk, ra, rb, backlash, cs, d_a, 0.0, gap_tol, -1)
+                _classify(act, kk, ra, rb, rc, backlash, cs, d_a, 0.0, gap_tol, -1)
                 classify = False
             # Contact stiffness and force ramp of the touching set; behind the series
             # compliance: F = (K delta - R) / f, f = 1 + c_s K.
-            kraw, r0s, r1s = _sums(act, kk, ra, rb, backlash)
+            kraw, r0s, r1s, r2s = _sums(act, kk, ra, rb, rc, backlash)
             fser = 1.0 + cs * kraw
             kc = kraw / fser
             free = not kc > 0.0
@@ -578,11 +599,13 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
             hv = 0.0
             px0 = 0.0
             pxs = 0.0
+            pxq = 0.0
             if not free:
-                # Particular solution of K x + c x' + m x'' = fa + r0s + (g1 + r1s) s + K e.
-                gs = g1 + r1s / fser
-                pxs = gs / kc
-                px0 = (fa + r0s / fser) / kc - c * gs / (kc * kc)
+                # Particular solution of K x + c x' + m x'' = G0 + G1 s + G2 s^2 + K e with
+                # G = fa + g1 s + R(s) / f: x_p = px0 + pxs s + pxq s^2.
+                pxq = r2s / fser / kc
+                pxs = (g1 + r1s / fser - 2.0 * c * pxq) / kc
+                px0 = (fa + r0s / fser - c * pxs - 2.0 * m * pxq) / kc
                 sx0 = px0
                 sv0 = pxs
                 for hh in range(nh):
@@ -628,11 +651,12 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                     s = nodes[jn] * h
                     svals[jn] = s
                     if not free and nh_use == 0:
-                        xs[jn] = ec[jn, 0] * hx + ec[jn, 1] * hv + px0 + pxs * s
-                        vs[jn] = ec[jn, 2] * hx + ec[jn, 3] * hv + pxs
+                        xs[jn] = ec[jn, 0] * hx + ec[jn, 1] * hv + px0 + (pxs + pxq * s) * s
+                        vs[jn] = ec[jn, 2] * hx + ec[jn, 3] * hv + pxs + 2.0 * pxq * s
                     else:
                         xs[jn], vs[jn] = _state(s, free, ex, m, x, v, fa, g1, hx, hv,
-                                                px0, pxs, xh_re[:nh_use], xh_im[:nh_use],
+                                                px0, pxs, pxq, xh_re[:nh_use],
+                                                xh_im[:nh_use],
                                                 omh[:nh_use])
                 if attempt == 1 or n_events >= MAX_EVENTS:
                     break
@@ -662,13 +686,23 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         gcand[j, si] = 0
                         if ra[j] == math.inf or act[j] == -side:
                             continue
-                        # Gap = side * delta + q0 + q1 s, rate = side * delta' + q1.
-                        q0, q1 = _gap(side, 0.0, 0.0, ra[j], rb[j], 0.0, backlash, fser, cs,
-                                      r0s, r1s)
-                        lo_ = (d_lo if side == 1 else -d_hi) + q0 + min(0.0, q1 * h)
-                        hi_ = (d_hi if side == 1 else -d_lo) + q0 + max(0.0, q1 * h)
-                        rlo = (v_lo if side == 1 else -v_hi) + q1
-                        rhi = (v_hi if side == 1 else -v_lo) + q1
+                        # Gap = side * delta + q(s), rate = side * delta' + q'(s), q quadratic:
+                        # its range over [0, h] from the ends and the vertex.
+                        q0, q1 = _gap(side, 0.0, 0.0, ra[j], rb[j], rc[j], 0.0, backlash, fser,
+                                      cs, r0s, r1s, r2s)
+                        qh, q1h = _gap(side, 0.0, 0.0, ra[j], rb[j], rc[j], h, backlash, fser,
+                                       cs, r0s, r1s, r2s)
+                        q_lo = min(q0, qh)
+                        q_hi = max(q0, qh)
+                        if (q1 < 0.0) != (q1h < 0.0):
+                            sv_ = q1 * h / (q1 - q1h)
+                            qv = q0 + 0.5 * q1 * sv_
+                            q_lo = min(q_lo, qv)
+                            q_hi = max(q_hi, qv)
+                        lo_ = (d_lo if side == 1 else -d_hi) + q_lo
+                        hi_ = (d_hi if side == 1 else -d_lo) + q_hi
+                        rlo = (v_lo if side == 1 else -v_hi) + min(q1, q1h)
+                        rhi = (v_hi if side == 1 else -v_lo) + max(q1, q1h)
                         reach = (lo_ <= 0.0) if act[j] == side else (hi_ >= 0.0)
                         if reach or (rlo <= 0.0 <= rhi):
                             gcand[j, si] = 1
@@ -677,9 +711,10 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 slot = -1
                 if n_cand > 0:
                     best, slot, ev_side = _first_event(
-                        act, ra, rb, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1,
-                        hx, hv, px0, pxs, xh_re[:nh_use], xh_im[:nh_use], omh[:nh_use], ste_a,
-                        ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s, dt)
+                        act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa,
+                        g1, hx, hv, px0, pxs, pxq, xh_re[:nh_use], xh_im[:nh_use],
+                        omh[:nh_use], ste_a, ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s,
+                        r2s, dt)
                 if slot < 0:
                     break
                 h = best
@@ -696,14 +731,15 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                         dj -= _ste(ste_a, ste_psi, pa, fbar, s, False)
                     damp_share = c * vs[jn] / kraw if not free else 0.0
                     # Pair deflection behind the series compliance.
-                    dj = (dj + cs * (r0s + r1s * s)) / fser
+                    dj = (dj + cs * (r0s + (r1s + r2s * s) * s)) / fser
                     fjn[nj, jn] = w0 + fbar * s
                     for j in range(nj):
                         if act[j] == 1:
-                            fjn[j, jn] = kk[j] * (dj - ra[j] - rb[j] * s + damp_share)
-                        elif act[j] == -1:
-                            fjn[j, jn] = kk[j] * (dj + backlash + ra[j] + rb[j] * s
+                            fjn[j, jn] = kk[j] * (dj - ra[j] - (rb[j] + rc[j] * s) * s
                                                   + damp_share)
+                        elif act[j] == -1:
+                            fjn[j, jn] = kk[j] * (dj + backlash + ra[j]
+                                                  + (rb[j] + rc[j] * s) * s + damp_share)
                 # Touching pairs of a full step: up to two take the one-loop update below.
                 ja = -1
                 jb = -1
@@ -854,7 +890,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
                 de = x
                 if nh > 0:
                     de -= _ste(ste_a, ste_psi, pa, fbar, h, False)
-                _after_event(act, kk, ra, rb, backlash, cs, de, h, slot, ev_side)
+                _after_event(act, kk, ra, rb, rc, backlash, cs, de, h, slot, ev_side)
             elif at_bp:
                 tau = tau_bp
                 lev += 1
@@ -882,7 +918,8 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
         for j in range(nj):
             if act[j] != 0 and okt[cc, j, cl]:
                 kj = kt[cc, j, cl]
-                rj = r0t[cc, j, cl] + rst[cc, j, cl] * (phi1 - cph[cl])
+                u_ = phi1 - cph[cl]
+                rj = r0t[cc, j, cl] + (rst[cc, j, cl] + rqt[cc, j, cl] * u_) * u_
                 kraw += kj
                 r0s += kj * rj if act[j] == 1 else -kj * (backlash + rj)
         fser = 1.0 + cs * kraw
@@ -894,7 +931,8 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, okt, 
         for j in range(nj):
             fj = 0.0
             if act[j] != 0 and okt[cc, j, cl]:
-                rj = r0t[cc, j, cl] + rst[cc, j, cl] * (phi1 - cph[cl])
+                u_ = phi1 - cph[cl]
+                rj = r0t[cc, j, cl] + (rst[cc, j, cl] + rqt[cc, j, cl] * u_) * u_
                 if act[j] == 1:
                     fj = kt[cc, j, cl] * (dp - rj + share)
                     flag = 1

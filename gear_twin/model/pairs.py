@@ -18,10 +18,12 @@ Layout (C cycles, J slots, P cells; all arrays frozen float64 unless said):
 - `phase` (P,): cell starts, phase[0] = 0, strictly ascending, < 1. Cell c spans
   [phase[c], phase[c + 1]) and the last one [phase[P - 1], 1).
 - `stiffness` (C, J, P) N/m: k_j, constant inside a cell (finite, >= 0).
-- `separation` (C, J, P, 2) m: r_j at the start ([..., 0]) and at the end ([..., 1]) of each cell,
-  linear in phase inside the cell (so, at constant speed, linear in time: the dynamics stay
-  exact). Both ends +inf where the pair cannot touch in that cell (out of mesh); otherwise both
-  finite. r may jump between cells (a pair that becomes able to touch, a tip corner).
+- `separation` (C, J, P, 3) m: r_j at the start ([..., 0]), the middle ([..., 1]) and the end
+  ([..., 2]) of each cell, quadratic in phase inside the cell through those three values (so, at
+  constant speed, quadratic in time: the dynamics stay exact, the force ramp of a piece being a
+  quadratic). All three +inf where the pair cannot touch in that cell (out of mesh); otherwise
+  all finite. r may jump between cells (a pair that becomes able to touch, a tip corner). A
+  (C, J, P, 2) array (start, end) is accepted as the linear special case (middle = the mean).
 - `position` (J, P, 2) m: contact position s of the pair along the line of action, measured from
   the start of the theoretical path A (s = 0) towards its end E (s = g_alpha), at the start and
   end of each cell, linear inside. Outside [0, g_alpha] (approach and recess zones of extended
@@ -72,7 +74,7 @@ class PairTable:
 
     phase: np.ndarray              # (P,) cell starts in [0, 1), phase[0] = 0
     stiffness: np.ndarray          # (C, J, P) N/m, constant per cell
-    separation: np.ndarray         # (C, J, P, 2) m at cell start/end, inf: cannot touch
+    separation: np.ndarray         # (C, J, P, 3) m at cell start/middle/end, inf: cannot touch
     position: np.ndarray           # (J, P, 2) m along the line of action from A
     tooth_offset: np.ndarray       # (J,) int: pair number m = cycle + tooth_offset[j]
     base_pitch: float              # p_b (m)
@@ -99,18 +101,23 @@ class PairTable:
         n_c, n_j, n_p = k.shape
         if not np.all(np.isfinite(k)) or np.any(k < 0.0):
             bad('stiffness', f'min {np.nanmin(k):g}', 'must be finite and >= 0 N/m')
-        r = _frozen(self.separation)
+        r = np.asarray(self.separation, dtype=float)
         if r.ndim == 3:
-            r = _frozen(r[None])
-        if r.shape != (n_c, n_j, n_p, 2):
-            bad('separation', f'shape {r.shape}', f'must be ({n_c}, {n_j}, {n_p}, 2) m')
+            r = r[None]
+        if r.ndim != 4 or r.shape[:3] != (n_c, n_j, n_p) or r.shape[3] not in (2, 3):
+            bad('separation', f'shape {r.shape}', f'must be ({n_c}, {n_j}, {n_p}, 3) m (cell'
+                ' start, middle, end) or (..., 2) (start, end: linear)')
         if np.any(np.isnan(r)) or np.any(r == -np.inf):
             bad('separation', 'NaN or -inf', 'must be finite or +inf (cannot touch) m')
-        inf0, inf1 = np.isinf(r[..., 0]), np.isinf(r[..., 1])
-        if np.any(inf0 != inf1):
-            c, j, p = np.argwhere(inf0 != inf1)[0]
+        inf = np.isinf(r)
+        if np.any(inf.any(axis=-1) != inf.all(axis=-1)):
+            c, j, p = np.argwhere(inf.any(axis=-1) != inf.all(axis=-1))[0]
             bad(f'separation[{c}, {j}, {p}]', r[c, j, p].tolist(),
-                'a cell is either out of mesh at both ends (inf, inf) or finite at both')
+                'a cell is either out of mesh at every point (inf) or finite at all')
+        if r.shape[3] == 2:
+            with np.errstate(invalid='ignore'):
+                r = np.stack([r[..., 0], 0.5 * (r[..., 0] + r[..., 1]), r[..., 1]], axis=-1)
+        r = _frozen(r)
         s = _frozen(self.position)
         if s.shape != (n_j, n_p, 2) or not np.all(np.isfinite(s)):
             bad('position', f'shape {s.shape}', f'must be finite with shape ({n_j}, {n_p}, 2) m')
@@ -177,10 +184,23 @@ class PairTable:
     def separation_at(self, phase, cycle=0):
         """Return r_j (..., J) m at mesh phase and cycle (inf: cannot touch)."""
         c, cell, w = self._locate(phase, cycle)
-        r0, r1 = self.separation[c, :, cell, 0], self.separation[c, :, cell, 1]
+        r = self.separation[c, :, cell]
+        w = np.asarray(w)[..., None]
         with np.errstate(invalid='ignore'):
-            out = r0 + (r1 - r0) * np.asarray(w)[..., None]
-        return np.where(np.isinf(r0), np.inf, out)
+            out = quadratic_through(r[..., 0], r[..., 1], r[..., 2], w)
+        return np.where(np.isinf(r[..., 0]), np.inf, out)
+
+    def separation_coefficients(self):
+        """
+        Return (r0, r1, r2) (C, J, P) of r = r0 + r1 u + r2 u^2, u the phase since the cell start.
+
+        Zero where the pair cannot touch (the kernel's form; ``separation`` says where).
+        """
+        r = self.separation
+        width = (self.cell_end - self.phase)[None, None, :]
+        ok = np.isfinite(r[..., 0])
+        a, b, c = (np.where(ok, r[..., i], 0.0) for i in range(3))
+        return a, (4.0 * b - 3.0 * a - c) / width, (2.0 * (a + c) - 4.0 * b) / width ** 2
 
     def position_at(self, phase):
         """Return the contact positions s_j (..., J) m at mesh phase."""
@@ -264,8 +284,8 @@ class PairTable:
         """
         Return the same table with extra cell starts (phases in (0, 1)), values unchanged.
 
-        Separation and position are split at the new phases by their linear interpolation, so
-        the result describes the same functions on a finer grid.
+        Separation (quadratic) and position (linear) are split at the new phases by their own
+        interpolation, so the result describes the same functions on a finer grid.
         """
         extra = np.asarray(breakpoints, dtype=float).reshape(-1)
         new = np.unique(np.concatenate([self.phase, extra[(extra > 0.0) & (extra < 1.0)]]))
@@ -277,17 +297,19 @@ class PairTable:
         w0 = (new - lo) / (hi - lo)
         w1 = (end_new - lo) / (hi - lo)
 
-        def split(a):
-            a0, a1 = a[..., old, 0], a[..., old, 1]
+        def split(a, ws):
+            pts = a[..., old, :]
             with np.errstate(invalid='ignore'):
-                b0 = a0 + (a1 - a0) * w0
-                b1 = a0 + (a1 - a0) * w1
-            b0 = np.where(np.isinf(a0), a0, b0)
-            b1 = np.where(np.isinf(a0), a0, b1)
-            return np.stack([b0, b1], axis=-1)
+                if a.shape[-1] == 3:
+                    b = [quadratic_through(pts[..., 0], pts[..., 1], pts[..., 2], w) for w in ws]
+                else:
+                    b = [pts[..., 0] + (pts[..., 1] - pts[..., 0]) * w for w in ws]
+            return np.stack([np.where(np.isinf(pts[..., 0]), pts[..., 0], v) for v in b],
+                            axis=-1)
 
         return PairTable(phase=new, stiffness=self.stiffness[..., old],
-                         separation=split(self.separation), position=split(self.position),
+                         separation=split(self.separation, (w0, 0.5 * (w0 + w1), w1)),
+                         position=split(self.position, (w0, w1)),
                          tooth_offset=self.tooth_offset, base_pitch=self.base_pitch,
                          path_of_contact=self.path_of_contact, pinion_teeth=self.pinion_teeth,
                          wheel_teeth=self.wheel_teeth, label=self.label,
@@ -297,6 +319,11 @@ class PairTable:
         """Return the mesh stiffness per cell (C, P) with every touching-capable pair (N/m)."""
         return np.sum(np.where(np.isfinite(self.separation[..., 0]), self.stiffness, 0.0),
                       axis=1)
+
+
+def quadratic_through(a, b, c, w):
+    """Return the quadratic through a (w = 0), b (w = 1/2) and c (w = 1) at w (arrays welcome)."""
+    return a + w * (4.0 * b - 3.0 * a - c) + w * w * (2.0 * (a + c) - 4.0 * b)
 
 
 def _theoretical_slots(geom, cells):

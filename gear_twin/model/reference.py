@@ -251,20 +251,21 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     def cell_constants(cell, cyc):
         cc = cyc % table.n_cycles
         k = [float(v) for v in table.stiffness[cc, :, cell]]
-        r0 = table.separation[cc, :, cell, 0]
-        r1 = table.separation[cc, :, cell, 1]
+        pts = [[float(v) for v in table.separation[cc, j, cell]] for j in range(nj)]
         width = cell_end[cell] - table.phase[cell]
-        slope = [float((r1[j] - r0[j]) / width) if np.isfinite(r0[j]) else 0.0
-                 for j in range(nj)]
-        return k, [float(v) for v in r0], slope, float(table.phase[cell]), width
+        return k, pts, float(table.phase[cell]), width
 
     def cell_values(t, const):
-        k, r0, slope, start, width = const
+        k, pts, start, width = const
         ph = phase_at(t)
         u = ph - math.floor(ph) - start
         if u < -0.5:                             # wrapped at the end of the last cell
             u += 1.0
-        r = [r0[j] + slope[j] * u if r0[j] != math.inf else math.inf for j in range(nj)]
+        # Quadratic through the cell's start, middle and end values (Lagrange form).
+        w = u / width
+        lag = (2.0 * (w - 0.5) * (w - 1.0), -4.0 * w * (w - 1.0), 2.0 * w * (w - 0.5))
+        r = [sum(lg * p for lg, p in zip(lag, pts[j])) if pts[j][0] != math.inf
+             else math.inf for j in range(nj)]
         e = 0.0 if ste is None else float(ste(ph))
         return k, r, e, u / width
 
@@ -299,7 +300,7 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     def events_factory(const):
         evs = []
         for j in range(nj):
-            if const[1][j] == math.inf or const[0][j] <= 0.0:
+            if const[1][j][0] == math.inf or const[0][j] <= 0.0:
                 continue
             for side in (1, -1):
                 def ev(t, y, j=j, side=side):

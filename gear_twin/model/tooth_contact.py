@@ -907,10 +907,16 @@ def table_cells(gearset, geom, n_cells, max_gap=MAX_CORNER_GAP):
 
 
 def _interp_error(values, lo, hi):
-    """Return |values[lo..hi] - their chord| (points, ...): the linear-interpolation error."""
+    """
+    Return |values[lo..hi] - their quadratic| (points, ...): the table's interpolation error.
+
+    The quadratic through the first, middle and last point (hi - lo even: the middle is the
+    point (lo + hi) / 2), as the PairTable interpolates a cell's separation.
+    """
+    from gear_twin.model.pairs import quadratic_through
     seg = values[lo:hi + 1]
     w = np.linspace(0.0, 1.0, hi - lo + 1).reshape((-1,) + (1,) * (values.ndim - 1))
-    return np.abs(seg - (seg[0] + (seg[-1] - seg[0]) * w))
+    return np.abs(seg - quadratic_through(seg[0], seg[(hi - lo) // 2], seg[-1], w))
 
 
 def _without_deviations(gearset):
@@ -956,8 +962,9 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
       ``load``, default the rated F_bn) stays within stiffness_tolerance (relative) of its
       value at the cell centre (what the table stores; the centre's loads interpolated
       between the fine points), and
-    - the separation r_j stays within separation_tolerance (m) of its chord between the cell
-      ends (the table is linear inside a cell), the tolerance growing in proportion beyond
+    - the separation r_j stays within separation_tolerance (m) of the quadratic through its
+      values at the cell's start, middle and end (the table's interpolation; cells span an even
+      number of fine intervals, so the middle is a fine point), the tolerance growing beyond
       SEPARATION_REFERENCE (a corner 50 um away needs no nm accuracy). With ISO 1328
       deviations the form deviation's one-wave shape is bounded with the largest amplitude of
       the teeth, so the cells hold for every tooth pairing (every table cycle).
@@ -978,7 +985,7 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
             forms.append((which, float(np.max(np.abs(dev.form)))))
     out = []
     for a, b in zip(bounds[:-1], bounds[1:]):
-        n = max(int(math.ceil((b - a) * n_fine)), 1)
+        n = 2 * max(int(math.ceil(0.5 * (b - a) * n_fine)), 1)       # even
         ph = a + (b - a) * np.arange(n + 1) / n                      # fine points, ends incl.
         s = slot_positions(geom, ph)                                 # (n + 1, J)
         mid_s = slot_positions(geom, 0.5 * (a + b))
@@ -999,7 +1006,7 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
         out.append(a)
         while i < n:
             # Largest e with every check passing on [i, e] (the checks only get harder as the
-            # cell grows): bisection between e = i + 1 (always accepted) and n.
+            # cell grows): bisection over even e - i between i + 2 (always accepted) and n.
             def ok(e):
                 pc = 0.5 * (ph[i] + ph[e])
                 f_c = [np.interp(pc, ph, f_fine[:, j]) for j in range(f_fine.shape[1])]
@@ -1011,15 +1018,16 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
                 for amp, shape in shapes:
                     err = err + amp * _interp_error(shape, i, e)
                 return bool(np.all((err <= tol_r[i:e + 1])[:, can]))
-            lo, hi = i + 1, n
-            if not ok(hi):
+            lo, hi = 1, (n - i) // 2
+            if not ok(i + 2 * hi):
                 while hi - lo > 1:
                     mid = (lo + hi) // 2
-                    if ok(mid):
+                    if ok(i + 2 * mid):
                         lo = mid
                     else:
                         hi = mid
                 hi = lo
+            hi = i + 2 * hi
             if hi < n:
                 out.append(ph[hi])
             i = hi
@@ -1033,8 +1041,9 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     Return the gear_twin.model.pairs.PairTable of the gear set (the ``ltca`` stiffness model).
 
     Slots SLOT_OFFSETS (approach, path, path/recess, far recess); per cell the pair stiffness
-    k_j (constant, at the cell centre), the separation r_j at the cell ends (linear inside:
-    corner gap + relief + deviations; inf outside the zone where the corner gap <= max_gap) and
+    k_j (constant, at the cell centre), the separation r_j at the cell's start, middle and end
+    (quadratic inside: corner gap + relief + deviations; inf outside the zone where the corner
+    gap <= max_gap) and
     the position s_j. The body coupling (FE basis: the median cross compliance; analytic: the
     blank twist) is the table's series_compliance c_s, and k_j = 1 / (c_jj - c_s): the table
     is piecewise linear in delta: the contact term of k_j is linearised (secant) at the pair's
@@ -1065,8 +1074,9 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     can = (s_mid >= lo) & (s_mid <= hi)                                  # (P, J)
     n_c = n_pattern_cycles(gearset)
     r0 = separations(gearset, geom, cells, range(n_c), max_gap=np.inf)   # (C, P, J)
+    rm = separations(gearset, geom, mids, range(n_c), max_gap=np.inf)
     r1 = separations(gearset, geom, ends, range(n_c), max_gap=np.inf)
-    sep = np.stack([r0, r1], axis=-1)                                    # (C, P, J, 2)
+    sep = np.stack([r0, rm, r1], axis=-1)                                # (C, P, J, 3)
     sep = np.where(can[None, :, :, None], sep, np.inf)
     if not np.all(np.isfinite(sep[:, can])):
         raise ValueError('pair_table: a separation inside the contact zone is not finite')
