@@ -64,7 +64,8 @@ from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_c
                                             StiffnessCurve, transmission_error, TransmissionError)
 from gear_twin.model.pair_kernel import (_modal_piece_upward, expm_at as _k_expm_at,
                                          expm_params as _k_expm_params, modal_taylor_update,
-                                         N_CACHE, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
+                                         HCAP_OMEGA, NT_MAX, pair_kernel,
+                                         PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -485,8 +486,6 @@ class DynamicsState:
         self._st = np.zeros(8)
         n_slots = 0 if model.pairs is None else model.pairs.n_slots
         self._act = np.zeros(n_slots, dtype=np.int8)    # pair states: 1 drive, 0, -1 back
-        self._ecache = np.zeros((N_CACHE, LOBATTO.size, 4))
-        self._ckey = np.zeros(N_CACHE)
         self._er = np.zeros(model.n_modes)       # eta.real
         self._ei = np.zeros(model.n_modes)       # eta.imag
         self.reset()
@@ -525,7 +524,6 @@ class DynamicsState:
         self.last_speed = None if speed is None else float(speed)
         self.mesh_cycle = 0
         self._act[:] = 0
-        self._ckey[:] = 0.0
         if m.pairs is not None:
             self.contact = 0
             if torque is not None:
@@ -664,7 +662,7 @@ def advance(model, state, torque, speed):
 
 
 #: Positions of torque and speed in pair_kernel_args (set per call).
-PAIR_TORQUE_ARG, PAIR_SPEED_ARG = 31, 32
+PAIR_TORQUE_ARG, PAIR_SPEED_ARG = 34, 35
 
 
 def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_q):
@@ -674,16 +672,18 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
     nn, nh = LOBATTO.size, t['ste_a'].size
     args = [model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
             model.pairs.series_compliance, 1.0 / model.base_radius_pinion,
-            model.pinion_teeth / (2.0 * math.pi), t['cph'], t['kt'], t['r0t'], t['rst'],
-            t['rqt'], t['okt'], t['ste_a'], t['ste_psi'], t['lam_re'], t['lam_im'], t['omega_d'],
-            t['p0t'], t['pst'], t['W_re'], t['W_im'], t['Edt_re'], t['Edt_im'], t['nodes'],
-            t['C'], t['ifact'], state._st, state._act, state._er, state._ei, torque, speed,
-            out, pair_out, contact, modal_q, np.empty(nn), np.empty(nn), np.empty(nn),
-            np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nj), np.empty(nh), np.empty(nh),
-            np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
-            np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm), state._ecache, state._ckey,
+            model.pinion_teeth / (2.0 * math.pi), t['hcap'], t['cph'], t['k0t'], t['kst'],
+            t['kqt'], t['r0t'], t['rst'], t['rqt'], t['okt'], t['ste_a'], t['ste_psi'],
+            t['lam_re'], t['lam_im'], t['omega_d'], t['p0t'], t['pst'], t['W_re'], t['W_im'],
+            t['Edt_re'], t['Edt_im'], t['nodes'], t['C'], t['ifact'], state._st, state._act,
+            state._er, state._ei, torque, speed, out, pair_out, contact, modal_q,
+            np.empty(nn), np.empty(nn), np.empty(nn),                  # xs, vs, svals
+            *(np.empty(nj) for _ in range(6)),                         # ra rb rc ka kb kq
+            np.empty(3), np.empty(5), np.empty(NT_MAX), np.empty(NT_MAX),   # kp rp ta es
+            np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
+            np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm),
             t['tq_re'], t['tq_im'], t['tq_n'], np.zeros((nj + 1, nn)), np.zeros((nj, 2, nn)),
-            np.zeros((nn, 4)), np.zeros((2, nn)), np.zeros((nj, 2), dtype=np.int8)]
+            np.zeros((2, nn)), np.zeros((nj, 2), dtype=np.int8)]
     assert args[PAIR_TORQUE_ARG] is torque and args[PAIR_SPEED_ARG] is speed
     return args
 
@@ -821,6 +821,12 @@ def _build_pair_tables(model):
     width = np.diff(cph)
     ok = np.isfinite(table.separation[..., 0])
     r0, slope, curv = table.separation_coefficients()
+    k0, k1, k2 = table.stiffness_coefficients()
+    # The stiffest touching set (every pair that can touch at its largest k in the cell)
+    # bounds omega over a piece: the series' pieces are capped at HCAP_OMEGA / omega_max.
+    k_max = float(np.max(np.sum(np.where(ok, table.stiffness.max(axis=-1), 0.0), axis=1)))
+    m, c_d = model.equivalent_mass, model.mesh_damping
+    omega_max = math.sqrt(k_max / m + (0.5 * c_d / m) ** 2)
     nj, n_p, nm = table.n_slots, table.n_cells, model.n_modes
     p0 = np.zeros((nj, n_p, nm))
     ps = np.zeros((nj, n_p, nm))
@@ -846,8 +852,8 @@ def _build_pair_tables(model):
             n_terms += 1
         tq_n[b] = n_terms
     c = np.ascontiguousarray
-    return {'cph': c(cph), 'kt': c(table.stiffness), 'r0t': c(r0), 'rst': c(slope),
-            'rqt': c(curv),
+    return {'cph': c(cph), 'k0t': c(k0), 'kst': c(k1), 'kqt': c(k2), 'r0t': c(r0),
+            'rst': c(slope), 'rqt': c(curv), 'hcap': HCAP_OMEGA / omega_max,
             'okt': c(ok), 'p0t': c(p0), 'pst': c(ps), 'tq_re': c(tq.real), 'tq_im': c(tq.imag),
             'tq_n': tq_n}
 

@@ -7,18 +7,26 @@ The mesh force of the pair model (see gear_twin.model.pairs) is
 
 with delta = x - e(phi) (STE), the drive set the pairs with delta > r_j, the back set those
 with -delta - b > r_j (b the total backlash; with b = 0 the back flank touches as soon as
-delta < -r_j), and the damping c x' acting while any pair touches. Inside a piece (one phase
-cell of the table, a fixed set of touching pairs) this is K x - K e - R(t) + c x' with
-K = sum k_j constant and R quadratic in time (r_j quadratic in phase inside a cell, phase linear
-in time inside a step): the same equation as the single-stiffness kernel (dynamics.py) with a
-quadratic force term, solved in closed form (particular solution px0 + pxs s + pxq s^2).
-A quadratic r_j follows the corner gap and a parabolic relief within 2 nm on cells ~2.5x
-wider than a linear one needs, and the cells a step crosses set the kernel's cost. Pieces end at the table's cell boundaries (times from the
-phase) and where a pair's gap (delta - r_j, or -delta - b - r_j on the back flank) changes sign,
-located by a scan of the 5 Lobatto nodes of the piece (and of each gap's extremum between
-nodes, as in dynamics.py, so a grazing pair is not stepped over) and a safeguarded Newton
-iteration on the closed-form solution. After an event every pair is classified again by the
-sign of its gap at the event.
+delta < -r_j), and the damping c x' acting while any pair touches. The table gives k_j and r_j
+quadratic in phase inside each cell (pairs.PairTable); the phase runs linearly in time inside a
+step, so inside a piece (one cell, a fixed set of touching pairs) the set's stiffness K(s) is a
+quadratic and its force offset R(s) = sum +-k_j r_j a quartic in the offset s, and the mesh
+equation is linear with polynomial coefficients:
+
+    f m x'' + f c x' + K x = f F_n + R + K e,    f = 1 + c_s K (series compliance c_s).
+
+Its solution is an entire function of s; the kernel sums its Taylor series (``_series``: a
+five-term recurrence per coefficient, in sigma = s / h, until two terms in a row are below
+SERIES_TOL of the largest, ~15-20 terms at h |omega| <= 0.6; pieces are capped at
+HCAP_OMEGA / omega_max, so a low internal rate splits steps instead of losing accuracy). That
+is exact to rounding like the closed form it replaced (constant K, linear R), and it lets a
+cell span a quadratic k_j: 11 cells per base pitch on the paper's pair for k within 0.1 %
+where the piecewise-constant k needed 76 for 1 %, and the cells a step crosses set the cost.
+Pieces end at the cell boundaries (times from the phase) and where a pair's gap (delta_p -
+r_j, or -delta_p - b - r_j on the back flank) changes sign, located by a scan of the 5 Lobatto
+nodes of the piece (and of each gap's extremum between nodes, as in dynamics.py, so a grazing
+pair is not stepped over) and a safeguarded Newton iteration on the series. After an event
+every pair is classified again by the sign of its gap at the event.
 
 Body modes: q_i'' + 2 zeta_i w_i q_i' + w_i^2 q_i = sum_j P_ij(phi) F_j(t), with F_j the force
 of pair j (its spring force plus the share k_j / K of the damping force) and P_ij the modal
@@ -27,41 +35,38 @@ model refines the table's cells until it is, see dynamics.pair_participation). T
 is smooth inside a piece, so the exponential quadrature of dynamics.py (degree 4 on the Lobatto
 nodes against e^{lambda (h - s)}) applies unchanged, without kinks.
 
-Cost of a piece (what a table-cell crossing adds; bench/dynamics.py). The method and its error
-are those above; only the arithmetic is arranged to be cheap:
-- mesh: e^{A s} at the four inner Lobatto nodes from two sin/cos/exp evaluations (at x1 h and
-  h/2; the others by the double-angle and difference formulas, exact to rounding); full steps
-  take them from a 256-entry cache hashed by cell and touching set and keyed by K (exact
-  match, so a collision only recomputes);
+Cost of a piece (what a table-cell crossing or an event adds; bench/dynamics.py):
+- mesh: the series (~5 multiply-adds per term), evaluated at the four inner Lobatto nodes in one
+  loop of four independent Horner chains;
 - event scan: a pair flank is searched only if its gap can reach 0 at a node or its rate
-  changes sign (bounds from the node extrema of delta and delta'); the search itself (Hermite
-  grazing estimate, bisection, safeguarded Newton) is unchanged and out of line, with the
-  classification after an event, so the hot loop stays small (measured: the inlined search made
-  every piece ~2x slower in the mesh part through code size alone);
+  changes sign (bounds from the node extrema of delta and delta' and the gap's own quartic);
+  the search itself (Hermite grazing estimate, bisection, safeguarded Newton) is out of line,
+  with the classification after an event, so the hot loop stays small;
 - modes: the quadrature's monomial coefficients b_m = h sum_n C[n, m] u_n are formed per
   touching pair (mode-free) and then mapped to the modes by the participation (p0, slope);
   phi_5(lambda h) is the Taylor series sum_q tq[q] (h / dt)^q with per-mode coefficients
-  tq[q] = (lambda dt)^q / (q + 5)! precomputed (one real-times-complex multiply-add per term and
-  mode; terms until the remainder bound is 1e-17 of phi_5, as before), phi_4..phi_0 by the
-  stable downward recurrence fused with the propagation and the quadrature in one loop over
-  the modes. The results equal the previous arrangement to rounding (~1e-16 relative).
-What remains per crossing (measured, 20 modes) is the modal piece (~20 ns per mode: the
-Taylor series of ~10-17 terms, the recurrence, the b_m mapping) and the mesh closed form of the
-extra piece; both scale with the cells a step crosses, which the table's k tolerance sets.
+  tq[q] = (lambda dt)^q / (q + 5)! precomputed, phi_4..phi_0 by the stable downward recurrence
+  fused with the propagation and the quadrature in one loop over the modes (~20 ns per mode
+  and piece); full steps take precomputed weights.
 """
 
 import math
 
 import numba
+import numpy as np
 
 FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': NaNs propagate
 NN = 5                        # Lobatto nodes per piece (compile-time constant)
 GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
+LOBATTO_GAP = math.sqrt(21.0) / 14.0   # widest interval between two Lobatto nodes (of h)
 TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
 MAX_EVENTS = 64               # contact events per step before the step is forced through
 PIECE_TAYLOR_TERMS = 60       # Taylor terms of phi_5 on a piece (the kernel's cap)
 TQ_BINS = 64                  # bins of h / dt for the Taylor term count of a piece
-N_CACHE = 256                 # cached node exponentials of full steps (hashed, keyed by K)
+NT_MAX = 40                   # Taylor terms of a piece's mesh series (the kernel's cap)
+SERIES_TOL = 1e-18            # a series ends when two terms in a row are below this x the largest
+HCAP_OMEGA = 1.0              # pieces no longer than this / omega_max (s): fast convergence
+RECIP2 = np.array([1.0 / ((n + 2) * (n + 1)) for n in range(NT_MAX)])   # a kernel constant
 
 # error_model='numpy': no zero-divisor branches (they keep loops scalar; see dynamics.py).
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
@@ -100,52 +105,6 @@ def expm_at(a, b2, b, km, s):
 
 
 @_inline
-def _expm_nodes(a, b2, b, km, h, x1, en):
-    """
-    e^{A s} at the inner Lobatto nodes s = (x1, 1/2, 1 - x1, 1) h into en[1:5] (rows e11..e22).
-
-    Two sine/cosine/exponential evaluations (at x1 h and h / 2) instead of four: the others by
-    the double-angle and difference formulas (underdamped; otherwise each node directly).
-    a, b2, b from expm_params, km = k/m.
-    """
-    if b2 > 0.0:
-        c1 = math.cos(b * x1 * h)
-        s1 = math.sin(b * x1 * h)
-        c2 = math.cos(0.5 * b * h)
-        s2 = math.sin(0.5 * b * h)
-        c4 = 1.0 - 2.0 * s2 * s2
-        s4 = 2.0 * s2 * c2
-        c3 = c4 * c1 + s4 * s1
-        s3 = s4 * c1 - c4 * s1
-        e1 = math.exp(a * x1 * h)
-        e2 = math.exp(0.5 * a * h)
-        e4 = e2 * e2
-        e3 = e4 / e1
-        ib = 1.0 / b
-        for jn in range(1, 5):
-            if jn == 1:
-                cs, sn, ea = c1, s1 * ib, e1
-            elif jn == 2:
-                cs, sn, ea = c2, s2 * ib, e2
-            elif jn == 3:
-                cs, sn, ea = c3, s3 * ib, e3
-            else:
-                cs, sn, ea = c4, s4 * ib, e4
-            en[jn, 0] = ea * (cs - a * sn)
-            en[jn, 1] = ea * sn
-            en[jn, 2] = -ea * km * sn
-            en[jn, 3] = ea * (cs + a * sn)
-    else:
-        for jn in range(1, 5):
-            xi = x1 if jn == 1 else (0.5 if jn == 2 else (1.0 - x1 if jn == 3 else 1.0))
-            e11, e12, e21, e22 = expm_at(a, b2, b, km, xi * h)
-            en[jn, 0] = e11
-            en[jn, 1] = e12
-            en[jn, 2] = e21
-            en[jn, 3] = e22
-
-
-@_inline
 def _cell(cph, n_cells, guess, ph):
     """Index of the cell holding phase ph: forward from guess, else by bisection."""
     if 0 <= guess < n_cells and cph[guess] <= ph:
@@ -179,82 +138,179 @@ def _ste(ste_a, ste_psi, pa, fbar, s, deriv):
 
 
 @_inline
-def _state(s, free, ex, m, x0, v0, fa, ga, hx, hv, px0, pxs, pxq, xh_re, xh_im, omh):
-    """
-    Mesh state (x, x') at offset s of a piece (closed form, STE harmonics included).
-
-    ex: (a, b2, b, k/m) of the piece's e^{A s} (expm_params).
-    """
-    if free:
-        return (x0 + v0 * s + (0.5 * fa * s * s + ga * s * s * s / 6.0) / m,
-                v0 + (fa * s + 0.5 * ga * s * s) / m)
-    e11, e12, e21, e22 = expm_at(ex[0], ex[1], ex[2], ex[3], s)
-    xj = e11 * hx + e12 * hv + px0 + (pxs + pxq * s) * s
-    vj = e21 * hx + e22 * hv + pxs + 2.0 * pxq * s
-    for hh in range(omh.size):
-        cs = math.cos(omh[hh] * s)
-        sn = math.sin(omh[hh] * s)
-        xj += xh_re[hh] * sn + xh_im[hh] * cs
-        vj += omh[hh] * (xh_re[hh] * cs - xh_im[hh] * sn)
-    return xj, vj
+def _ste_series(ste_a, ste_psi, pa, fbar, h, es):
+    """Taylor coefficients es[q] of the STE e(pa + fbar s) in sigma = s / h (whole array)."""
+    for q in range(es.size):
+        es[q] = 0.0
+    for hh in range(ste_a.size):
+        w = 2.0 * math.pi * (hh + 1)
+        th = w * pa + ste_psi[hh]
+        sn = math.sin(th)
+        cn = math.cos(th)
+        wh = w * fbar * h
+        cq = ste_a[hh]
+        for q in range(es.size):
+            # d^q/dsigma^q sin(th + wh sigma) / q! = wh^q / q! sin(th + q pi / 2)
+            rq = q % 4
+            es[q] += cq * (sn if rq == 0 else (cn if rq == 1 else (-sn if rq == 2 else -cn)))
+            cq *= wh / (q + 1)
 
 
 @_inline
-def _gap(side, delta, rate, ra, rb, rc, s, backlash, f, cs, r0s, r1s, r2s):
+def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
+    """
+    Taylor coefficients ta[n] of the mesh deflection over a piece in sigma = s / h; their count.
+
+    The piece's equation f m x'' + f c x' + K x = f (fa + g1 s) + R + K e with K(s) (kp, degree
+    2), R(s) (rp, degree 4) the touching set's stiffness and force offset and f = 1 + c_s K
+    (series compliance), e the STE (es, nh > 0): polynomial coefficients, so the Taylor
+    coefficients follow from a recurrence of five terms each; x(0) = x, x'(0) = v. The series
+    is exact (an entire function: no radius limit); the terms are summed until two in a row
+    are below SERIES_TOL of the largest (h |omega| <= HCAP_OMEGA: at most ~20 terms). Written
+    as b_n+2 = p_n - a_n b_n+1 with p_n, a_n free of b_n+1, so one multiply-add per term is on
+    the critical path.
+    """
+    mm = m / (h * h)
+    cd = ca / h
+    k0 = kp[0]
+    k1 = kp[1] * h
+    k2 = kp[2] * h * h
+    f0 = 1.0 + cs * k0
+    f1 = cs * k1
+    f2 = cs * k2
+    fn1 = g1 * h
+    h2 = h * h
+    den0 = 1.0 / (f0 * mm)
+    # Forcing of the first five coefficients (the polynomial part).
+    q0 = f0 * fa + rp[0]
+    q1 = f0 * fn1 + f1 * fa + rp[1] * h
+    q2 = f1 * fn1 + f2 * fa + rp[2] * h2
+    q3 = f2 * fn1 + rp[3] * h2 * h
+    q4 = rp[4] * h2 * h2
+    ta[0] = x
+    ta[1] = v * h
+    big = abs(ta[0]) + abs(ta[1])
+    nt = ta.size
+    bm2 = 0.0               # b_{n-2}
+    bm1 = 0.0               # b_{n-1}
+    b0 = ta[0]              # b_n
+    b1 = ta[1]              # b_{n+1}
+    for n in range(ta.size - 2):
+        fl = float(n)
+        g = q0 if n == 0 else (q1 if n == 1 else (q2 if n == 2 else (
+            q3 if n == 3 else (q4 if n == 4 else 0.0))))
+        if nh > 0:
+            g += k0 * es[n] + (k1 * es[n - 1] if n >= 1 else 0.0) \
+                + (k2 * es[n - 2] if n >= 2 else 0.0)
+        dn = den0 * RECIP2[n]
+        an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
+        bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
+        cn = k1 + f2 * cd * (fl - 1.0)
+        pn = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn
+        b = pn - an * b1
+        ta[n + 2] = b
+        bm2 = bm1
+        bm1 = b0
+        b0 = b1
+        b1 = b
+        ab = abs(b)
+        if ab > big:
+            big = ab
+        if n >= 4 and ab + abs(b0) <= SERIES_TOL * big:
+            nt = n + 3
+            break
+    return nt
+
+
+@_inline
+def _at(ta, nt, sig, hinv):
+    """Deflection and its rate (x, x') at sigma = s / h of the series ta[:nt] (Horner)."""
+    xv = ta[nt - 1]
+    dv = (nt - 1) * ta[nt - 1]
+    for q in range(nt - 2, -1, -1):
+        xv = xv * sig + ta[q]
+        if q > 0:
+            dv = dv * sig + q * ta[q]
+    return xv, dv * hinv
+
+
+@_inline
+def _set_at(cs, kp, rp, s):
+    """(f, f', c_s R, c_s R') at offset s: f = 1 + c_s K of the touching set (kp, rp)."""
+    kv = kp[0] + (kp[1] + kp[2] * s) * s
+    dk = kp[1] + 2.0 * kp[2] * s
+    rv = rp[0] + s * (rp[1] + s * (rp[2] + s * (rp[3] + s * rp[4])))
+    dr = rp[1] + s * (2.0 * rp[2] + s * (3.0 * rp[3] + s * 4.0 * rp[4]))
+    return 1.0 + cs * kv, cs * dk, cs * rv, cs * dr
+
+
+@_inline
+def _gap(side, delta, rate, rj, drj, f, df, big_r, big_dr, backlash):
     """
     Gap of a pair (sign: > 0 touching) on the drive (side 1) or back (side -1) flank, and rate.
 
-    delta - r~ with the effective separation r~ = f r - c_s R of the touching set (f = 1 + c_s K,
-    r = ra + rb s + rc s^2 the pair's separation, R = r0s + r1s s + r2s s^2 the set's force
-    offset): the sign of delta_p - r with the pair deflection delta_p = (delta + c_s R) / f
-    behind the series compliance c_s.
+    delta + c_s R - f r_j: the sign of delta_p - r_j with the pair deflection
+    delta_p = (delta + c_s R) / f behind the series compliance c_s (f = 1 + c_s K, K and R the
+    touching set's stiffness and force offset; (f, df, big_r, big_dr) from _set_at, r_j and
+    its rate drj at the same offset).
     """
-    r = ra + (rb + rc * s) * s
-    dr = rb + 2.0 * rc * s
-    big_r = cs * (r0s + (r1s + r2s * s) * s)
-    big_dr = cs * (r1s + 2.0 * r2s * s)
     if side == 1:
-        return delta - f * r + big_r, rate - f * dr + big_dr
-    return -delta - f * (backlash + r) - big_r, -rate - f * dr - big_dr
+        return delta - f * rj + big_r, rate - df * rj - f * drj + big_dr
+    return (-delta - f * (backlash + rj) - big_r,
+            -rate - df * (backlash + rj) - f * drj - big_dr)
 
 
 @_inline
-def _sums(act, kk, ra, rb, rc, backlash):
-    """Stiffness K, force offset R = r0s + r1s s + r2s s^2 (raw, before c_s) of the set."""
-    kc = 0.0
-    r0s = 0.0
-    r1s = 0.0
-    r2s = 0.0
+def _sums_at(act, ka, kb, kq, ra, rb, rc, backlash, s):
+    """Stiffness K and force offset R (raw, before c_s) of the touching set at offset s."""
+    kv = 0.0
+    rv = 0.0
     for j in range(act.size):
-        if act[j] == 1:
-            kc += kk[j]
-            r0s += kk[j] * ra[j]
-            r1s += kk[j] * rb[j]
-            r2s += kk[j] * rc[j]
-        elif act[j] == -1:
-            kc += kk[j]
-            r0s -= kk[j] * (backlash + ra[j])
-            r1s -= kk[j] * rb[j]
-            r2s -= kk[j] * rc[j]
-    return kc, r0s, r1s, r2s
+        if act[j] != 0:
+            kj = ka[j] + (kb[j] + kq[j] * s) * s
+            rj = ra[j] + (rb[j] + rc[j] * s) * s
+            kv += kj
+            rv += kj * rj if act[j] == 1 else -kj * (backlash + rj)
+    return kv, rv
+
+
+@_inline
+def _set_poly(act, ka, kb, kq, ra, rb, rc, backlash, kp, rp):
+    """Coefficients in s of the touching set's K (kp, degree 2) and R = sum +-k_j r_j (rp, 4)."""
+    for q in range(3):
+        kp[q] = 0.0
+    for q in range(5):
+        rp[q] = 0.0
+    for j in range(act.size):
+        if act[j] == 0:
+            continue
+        kp[0] += ka[j]
+        kp[1] += kb[j]
+        kp[2] += kq[j]
+        sg = 1.0 if act[j] == 1 else -1.0
+        p0 = ra[j] if act[j] == 1 else backlash + ra[j]
+        rp[0] += sg * ka[j] * p0
+        rp[1] += sg * (ka[j] * rb[j] + kb[j] * p0)
+        rp[2] += sg * (ka[j] * rc[j] + kb[j] * rb[j] + kq[j] * p0)
+        rp[3] += sg * (kb[j] * rc[j] + kq[j] * rb[j])
+        rp[4] += sg * kq[j] * rc[j]
 
 
 @_jit
-def _flank_gap(sv, free, kc, ca, m, x, v, fa, g1, hx, hv, px0, pxs, pxq, xh_re, xh_im, omh,
-               ste_a, ste_psi, pa, fbar, side, raj, rbj, rcj, backlash, fser, cs, r0s, r1s,
-               r2s):
-    """Gap of a pair flank and its rate at offset sv of a piece (closed form, STE included)."""
-    ea_, eb2_, eb_ = expm_params(kc, ca, m)
-    xm, vm = _state(sv, free, (ea_, eb2_, eb_, kc / m), m, x, v, fa, g1, hx, hv, px0, pxs,
-                    pxq, xh_re, xh_im, omh)
+def _flank_gap(sv, ta, nt, hser, ste_a, ste_psi, pa, fbar, side, raj, rbj, rcj, backlash, cs,
+               kp, rp):
+    """Gap of a pair flank and its rate at offset sv of a piece (its series, STE included)."""
+    xm, vm = _at(ta, nt, sv / hser, 1.0 / hser)
     if ste_a.size > 0:
         xm -= _ste(ste_a, ste_psi, pa, fbar, sv, False)
         vm -= _ste(ste_a, ste_psi, pa, fbar, sv, True)
-    return _gap(side, xm, vm, raj, rbj, rcj, sv, backlash, fser, cs, r0s, r1s, r2s)
+    f, df, br, dbr = _set_at(cs, kp, rp, sv)
+    return _gap(side, xm, vm, raj + (rbj + rcj * sv) * sv, rbj + 2.0 * rcj * sv, f, df, br,
+                dbr, backlash)
 
 
 @_jit
-def _classify(act, kk, ra, rb, rc, backlash, cs, delta, s, tol, keep):
+def _classify(act, ka, kb, kq, ra, rb, rc, backlash, cs, delta, s, tol, keep):
     """
     Set every pair's state from the sign of its gaps at offset s (iterated to a fixed point).
 
@@ -262,16 +318,15 @@ def _classify(act, kk, ra, rb, rc, backlash, cs, delta, s, tol, keep):
     changed (the pair of a located event).
     """
     for it in range(act.size + 1):
-        kc, r0s, r1s, r2s = _sums(act, kk, ra, rb, rc, backlash)
-        f = 1.0 + cs * kc
+        kv, rv = _sums_at(act, ka, kb, kq, ra, rb, rc, backlash, s)
+        f = 1.0 + cs * kv
         changed = False
         for j in range(act.size):
             if ra[j] == math.inf or j == keep:
                 continue
-            gd, _ = _gap(1, delta, 0.0, ra[j], rb[j], rc[j], s, backlash, f, cs, r0s, r1s,
-                         r2s)
-            gb, _ = _gap(-1, delta, 0.0, ra[j], rb[j], rc[j], s, backlash, f, cs, r0s, r1s,
-                         r2s)
+            rj = ra[j] + (rb[j] + rc[j] * s) * s
+            gd, _ = _gap(1, delta, 0.0, rj, 0.0, f, 0.0, cs * rv, 0.0, backlash)
+            gb, _ = _gap(-1, delta, 0.0, rj, 0.0, f, 0.0, cs * rv, 0.0, backlash)
             new = act[j]
             if gd > tol:
                 new = 1
@@ -355,32 +410,31 @@ def _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei):
 
 
 @_jit
-def _after_event(act, kk, ra, rb, rc, backlash, cs, de, h, slot, ev_side):
+def _after_event(act, ka, kb, kq, ra, rb, rc, backlash, cs, de, h, slot, ev_side):
     """Set the pair states after the event of `slot` on flank `ev_side` at offset h."""
     leaving = act[slot] == ev_side
     act[slot] = 0 if leaving else ev_side
-    _classify(act, kk, ra, rb, rc, backlash, cs, de, h, 0.0, slot)
+    _classify(act, ka, kb, kq, ra, rb, rc, backlash, cs, de, h, 0.0, slot)
     if leaving:
         # A pair leaving one flank may touch the other at once (zero backlash).
-        kraw, r0s, r1s, r2s = _sums(act, kk, ra, rb, rc, backlash)
-        gb, _ = _gap(-ev_side, de, 0.0, ra[slot], rb[slot], rc[slot], h, backlash,
-                     1.0 + cs * kraw, cs, r0s, r1s, r2s)
+        kv, rv = _sums_at(act, ka, kb, kq, ra, rb, rc, backlash, h)
+        rj = ra[slot] + (rb[slot] + rc[slot] * h) * h
+        gb, _ = _gap(-ev_side, de, 0.0, rj, 0.0, 1.0 + cs * kv, 0.0, cs * rv, 0.0, backlash)
         if gb > 0.0:
             act[slot] = -ev_side
-            _classify(act, kk, ra, rb, rc, backlash, cs, de, h, 0.0, slot)
+            _classify(act, ka, kb, kq, ra, rb, rc, backlash, cs, de, h, 0.0, slot)
 
 
 @_jit
-def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa, g1, hx, hv,
-                 px0, pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar, backlash, fser, cs,
-                 r0s, r1s, r2s, dt):
+def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, ta, nt, hser, ste_a, ste_psi, pa,
+                 fbar, backlash, cs, kp, rp, dt):
     """
     Return (offset, slot, side) of the first contact event of the piece (slot -1: none).
 
     Scans the node intervals of the candidate flanks (gcand) in order for a gap that changes
     sign at a node or, grazing, at an extremum between two nodes (Hermite estimate, refined by
-    bisection on the gap rate), then locates the root by safeguarded Newton on the closed
-    form. Out of line: it runs on a small fraction of the pieces.
+    bisection on the gap rate), then locates the root by safeguarded Newton on the piece's
+    series. Out of line: it runs on a small fraction of the pieces.
     """
     slot = -1
     ev_side = 0
@@ -388,6 +442,8 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v
     for jn in range(1, NN):
         s_lo = svals[jn - 1]
         s_hi = svals[jn]
+        fa_, dfa, bra, dbra = _set_at(cs, kp, rp, s_lo)
+        fb_, dfb, brb, dbrb = _set_at(cs, kp, rp, s_hi)
         for j in range(nj):
             for si in range(2):
                 if gcand[j, si] == 0:
@@ -395,10 +451,12 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v
                 side = 1 - 2 * si
                 # Gap on this side: > 0 touching. Current: touching iff act == side.
                 inside = act[j] == side
-                ga_, gra = _gap(side, gscan[0, jn - 1], gscan[1, jn - 1], ra[j], rb[j],
-                                rc[j], s_lo, backlash, fser, cs, r0s, r1s, r2s)
-                gb_, grb = _gap(side, gscan[0, jn], gscan[1, jn], ra[j], rb[j], rc[j],
-                                s_hi, backlash, fser, cs, r0s, r1s, r2s)
+                ga_, gra = _gap(side, gscan[0, jn - 1], gscan[1, jn - 1],
+                                ra[j] + (rb[j] + rc[j] * s_lo) * s_lo, rb[j] + 2.0 * rc[j] * s_lo,
+                                fa_, dfa, bra, dbra, backlash)
+                gb_, grb = _gap(side, gscan[0, jn], gscan[1, jn],
+                                ra[j] + (rb[j] + rc[j] * s_hi) * s_hi, rb[j] + 2.0 * rc[j] * s_hi,
+                                fb_, dfb, brb, dbrb, backlash)
                 crossed = (gb_ < 0.0) if inside else (gb_ > 0.0)
                 e_lo = s_lo
                 e_hi = s_hi
@@ -433,20 +491,17 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v
                     a_hi = s_hi
                     for it in range(60):
                         sm = 0.5 * (a_lo + a_hi)
-                        gm, grm = _flank_gap(sm, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                             pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa,
-                                             fbar, side, ra[j], rb[j], rc[j], backlash,
-                                             fser, cs, r0s, r1s, r2s)
+                        gm, grm = _flank_gap(sm, ta, nt, hser, ste_a, ste_psi, pa, fbar,
+                                             side, ra[j], rb[j], rc[j], backlash, cs, kp,
+                                             rp)
                         if (grm < 0.0) == inside:
                             a_lo = sm
                         else:
                             a_hi = sm
                         if a_hi - a_lo <= 1e-15 * dt:
                             break
-                    gm, grm = _flank_gap(a_lo, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                         pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
-                                         side, ra[j], rb[j], rc[j], backlash, fser, cs,
-                                         r0s, r1s, r2s)
+                    gm, grm = _flank_gap(a_lo, ta, nt, hser, ste_a, ste_psi, pa, fbar, side,
+                                         ra[j], rb[j], rc[j], backlash, cs, kp, rp)
                     if (gm >= 0.0) if inside else (gm <= 0.0):
                         continue
                     e_hi = a_lo
@@ -457,10 +512,8 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v
                 root = hi
                 sg = 1.0 if inside else -1.0
                 for it in range(100):
-                    gm, grm = _flank_gap(sx, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                         pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
-                                         side, ra[j], rb[j], rc[j], backlash, fser, cs,
-                                         r0s, r1s, r2s)
+                    gm, grm = _flank_gap(sx, ta, nt, hser, ste_a, ste_psi, pa, fbar, side,
+                                         ra[j], rb[j], rc[j], backlash, cs, kp, rp)
                     g = sg * gm
                     gd = sg * grm
                     if g > 0.0:
@@ -481,10 +534,8 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v
                     if root >= hi:
                         root = hi
                         break
-                    gm, _ = _flank_gap(root, free, kc, ca, m, x, v, fa, g1, hx, hv, px0,
-                                       pxs, pxq, xh_re, xh_im, omh, ste_a, ste_psi, pa, fbar,
-                                       side, ra[j], rb[j], rc[j], backlash, fser, cs, r0s,
-                                       r1s, r2s)
+                    gm, _ = _flank_gap(root, ta, nt, hser, ste_a, ste_psi, pa, fbar, side,
+                                       ra[j], rb[j], rc[j], backlash, cs, kp, rp)
                     if sg * gm < 0.0:
                         break
                     root = root + 1e-15 * dt * (4 ** it)
@@ -498,26 +549,26 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v
 
 
 @_jit
-def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, okt, ste_a,
-                ste_psi,
-                lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes, cmat, ifact,
-                st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
-                xs, vs, svals, ra, rb, rc, kk, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi,
-                ecache, ckey, tq_re, tq_im, tq_n, fjn, abm, enode, gscan, gcand):
+def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt, r0t, rst, rqt,
+                okt, ste_a, ste_psi, lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes,
+                cmat, ifact, st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
+                xs, vs, svals, ra, rb, rc, ka, kb, kq, kp, rp, ta, es, uu, bm, pr, pi, zr, zi,
+                tq_re, tq_im, tq_n, fjn, abm, gscan, gcand):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
-    cph (P + 1,) cell starts + 1.0; kt, r0t, rst, okt (C, J, P): stiffness, separation at the
-    cell start, its slope per unit phase, 1 where the pair can touch; p0t, pst (J, P, N):
-    participation at the cell start and its slope per unit phase. st: time, phase, x, x', last
-    torque, last speed, contact flag, mesh cycle; act (J,) int8 pair states (1 drive, 0 open,
-    -1 back flank). out (8, n): t, phase, mesh frequency, x, x', force, contact stiffness,
-    mesh cycle; pair_out (n, J) pair forces (N).
+    cph (P + 1,) cell starts + 1.0; k0t, kst, kqt and r0t, rst, rqt (C, J, P): stiffness and
+    separation as k0 + k1 u + k2 u^2 in the phase u since the cell start; okt (C, J, P) 1 where
+    the pair can touch; p0t, pst (J, P, N): participation at the cell start and its slope per
+    unit phase; hcap: the longest piece (s) the series takes (HCAP_OMEGA / omega_max). st:
+    time, phase, x, x', last torque, last speed, contact flag, mesh cycle; act (J,) int8 pair
+    states (1 drive, 0 open, -1 back flank). out (8, n): t, phase, mesh frequency, x, x',
+    force, contact stiffness, mesh cycle; pair_out (n, J) pair forces (N).
     """
     n_steps = torque.size
     n_cells = cph.size - 1
-    n_cyc = kt.shape[0]
-    nj = kt.shape[1]
+    n_cyc = k0t.shape[0]
+    nj = k0t.shape[1]
     nn = NN
     nm = lam_re.size
     nh = ste_a.size
@@ -525,7 +576,6 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
     lam_abs_max = 0.0
     for i in range(nm):
         lam_abs_max = max(lam_abs_max, math.hypot(lam_re[i], lam_im[i]))
-    n_cache = ckey.size
 
     t = st[0]
     phi0 = st[1]
@@ -560,6 +610,10 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
                 classify = True
                 continue
             h = tau_bp - tau if at_bp else dt - tau
+            capped = h > hcap
+            if capped:
+                h = hcap
+                at_bp = False
             pa = phi0 + fbar * tau
             fa = f_prev + g1 * tau
             cc = int(cycle + base) % n_cyc
@@ -568,96 +622,94 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
             if nh > 0:
                 e_a = _ste(ste_a, ste_psi, pa, fbar, 0.0, False)
             d_a = x - e_a
+            # k_j and r_j in the offset s of the piece (u = w0 + fbar s): a + b s + q s^2.
             for j in range(nj):
-                kk[j] = kt[cc, j, lev]
-                if okt[cc, j, lev] and kk[j] > 0.0:
-                    # r_j = r0 + r1 u + r2 u^2 in the phase u since the cell start,
-                    # u = w0 + fbar s: ra + rb s + rc s^2 in the offset s of the piece.
+                if okt[cc, j, lev] and k0t[cc, j, lev] > 0.0:
+                    k1_ = kst[cc, j, lev]
+                    k2_ = kqt[cc, j, lev]
+                    ka[j] = k0t[cc, j, lev] + (k1_ + k2_ * w0) * w0
+                    kb[j] = (k1_ + 2.0 * k2_ * w0) * fbar
+                    kq[j] = k2_ * fbar * fbar
+                    r1_ = rst[cc, j, lev]
                     r2_ = rqt[cc, j, lev]
-                    ra[j] = r0t[cc, j, lev] + (rst[cc, j, lev] + r2_ * w0) * w0
-                    rb[j] = (rst[cc, j, lev] + 2.0 * r2_ * w0) * fbar
+                    ra[j] = r0t[cc, j, lev] + (r1_ + r2_ * w0) * w0
+                    rb[j] = (r1_ + 2.0 * r2_ * w0) * fbar
                     rc[j] = r2_ * fbar * fbar
                 else:
+                    ka[j] = 0.0
+                    kb[j] = 0.0
+                    kq[j] = 0.0
                     ra[j] = math.inf
                     rb[j] = 0.0
                     rc[j] = 0.0
                     act[j] = 0
             if classify:
-                _classify(act, kk, ra, rb, rc, backlash, cs, d_a, 0.0, gap_tol, -1)
+                _classify(act, ka, kb, kq, ra, rb, rc, backlash, cs, d_a, 0.0, gap_tol, -1)
                 classify = False
-            # Contact stiffness and force ramp of the touching set; behind the series
-            # compliance: F = (K delta - R) / f, f = 1 + c_s K.
-            kraw, r0s, r1s, r2s = _sums(act, kk, ra, rb, rc, backlash)
-            fser = 1.0 + cs * kraw
-            kc = kraw / fser
-            free = not kc > 0.0
+            # Stiffness K(s) and force offset R(s) of the touching set; behind the series
+            # compliance F = (K delta - R) / f, f = 1 + c_s K.
+            _set_poly(act, ka, kb, kq, ra, rb, rc, backlash, kp, rp)
+            free = True
+            for j in range(nj):
+                if act[j] != 0:
+                    free = False
             ca = 0.0 if free else c
-            # e^{A s} parameters of the piece (one square root for every node).
-            ea_, eb2_, eb_ = expm_params(kc, ca, m)
-            ex = (ea_, eb2_, eb_, kc / m)
-            hx = 0.0
-            hv = 0.0
-            px0 = 0.0
-            pxs = 0.0
-            pxq = 0.0
-            if not free:
-                # Particular solution of K x + c x' + m x'' = G0 + G1 s + G2 s^2 + K e with
-                # G = fa + g1 s + R(s) / f: x_p = px0 + pxs s + pxq s^2.
-                pxq = r2s / fser / kc
-                pxs = (g1 + r1s / fser - 2.0 * c * pxq) / kc
-                px0 = (fa + r0s / fser - c * pxs - 2.0 * m * pxq) / kc
-                sx0 = px0
-                sv0 = pxs
-                for hh in range(nh):
-                    om = 2.0 * math.pi * (hh + 1) * fbar
-                    arg = 2.0 * math.pi * (hh + 1) * pa + ste_psi[hh]
-                    amp = ste_a[hh] * complex(math.cos(arg), math.sin(arg))
-                    xc = kc * amp / complex(kc - m * om * om, c * om)
-                    xh_re[hh] = xc.real
-                    xh_im[hh] = xc.imag
-                    omh[hh] = om
-                    sx0 += xc.imag
-                    sv0 += om * xc.real
-                hx = x - sx0
-                hv = v - sv0
-                if abs(hx) < TINY:
-                    hx = 0.0
-                if abs(hv) < TINY:
-                    hv = 0.0
+            # The piece's Taylor series in sigma = s / hser (hser: the piece before events).
+            hser = h
             nh_use = 0 if free else nh
-            full = (tau == 0.0) and (not at_bp)
+            if nh_use > 0:
+                _ste_series(ste_a, ste_psi, pa, fbar, hser, es)
+            nt = _series(ta, x, v, hser, m, ca, cs, kp, rp, fa, g1, es, nh_use)
+            hinv = 1.0 / hser
+            full = (tau == 0.0) and (not at_bp) and (not capped)
             slot = -1
             ev_side = 0
             for attempt in range(2):
                 xs[0] = x
                 vs[0] = v
                 svals[0] = 0.0
-                # Node exponentials: of a full step from the cache (hashed by cell and touching
-                # set, keyed by the contact stiffness), of a piece from two sin/cos/exp.
-                ec = enode
-                if not free and nh_use == 0:
-                    if full:
-                        hk = lev * 97 + cc * 7919
-                        for j in range(nj):
-                            if act[j] != 0:
-                                hk += 1 << (j % 16)
-                        ec = ecache[hk % n_cache]
-                        if ckey[hk % n_cache] != kc:
-                            ckey[hk % n_cache] = kc
-                            _expm_nodes(ea_, eb2_, eb_, ex[3], dt, nodes[1], ec)
-                    else:
-                        _expm_nodes(ea_, eb2_, eb_, ex[3], h, nodes[1], ec)
-                for jn in range(1, nn):
-                    s = nodes[jn] * h
-                    svals[jn] = s
-                    if not free and nh_use == 0:
-                        xs[jn] = ec[jn, 0] * hx + ec[jn, 1] * hv + px0 + (pxs + pxq * s) * s
-                        vs[jn] = ec[jn, 2] * hx + ec[jn, 3] * hv + pxs + 2.0 * pxq * s
-                    else:
-                        xs[jn], vs[jn] = _state(s, free, ex, m, x, v, fa, g1, hx, hv,
-                                                px0, pxs, pxq, xh_re[:nh_use],
-                                                xh_im[:nh_use],
-                                                omh[:nh_use])
+                # The four inner nodes together (independent Horner chains).
+                s1 = nodes[1] * h
+                s2 = nodes[2] * h
+                s3 = nodes[3] * h
+                s4 = nodes[4] * h
+                g1_ = s1 * hinv
+                g2_ = s2 * hinv
+                g3_ = s3 * hinv
+                g4_ = s4 * hinv
+                top = ta[nt - 1]
+                x1_ = top
+                x2_ = top
+                x3_ = top
+                x4_ = top
+                d1_ = (nt - 1) * top
+                d2_ = d1_
+                d3_ = d1_
+                d4_ = d1_
+                for q in range(nt - 2, 0, -1):
+                    tq_ = ta[q]
+                    qt_ = q * tq_
+                    x1_ = x1_ * g1_ + tq_
+                    x2_ = x2_ * g2_ + tq_
+                    x3_ = x3_ * g3_ + tq_
+                    x4_ = x4_ * g4_ + tq_
+                    d1_ = d1_ * g1_ + qt_
+                    d2_ = d2_ * g2_ + qt_
+                    d3_ = d3_ * g3_ + qt_
+                    d4_ = d4_ * g4_ + qt_
+                t0_ = ta[0]
+                xs[1] = x1_ * g1_ + t0_
+                xs[2] = x2_ * g2_ + t0_
+                xs[3] = x3_ * g3_ + t0_
+                xs[4] = x4_ * g4_ + t0_
+                vs[1] = d1_ * hinv
+                vs[2] = d2_ * hinv
+                vs[3] = d3_ * hinv
+                vs[4] = d4_ * hinv
+                svals[1] = s1
+                svals[2] = s2
+                svals[3] = s3
+                svals[4] = s4
                 if attempt == 1 or n_events >= MAX_EVENTS:
                     break
                 # Scan the node intervals in order for a pair whose gap changes sign (at a
@@ -686,39 +738,45 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
                         gcand[j, si] = 0
                         if ra[j] == math.inf or act[j] == -side:
                             continue
-                        # Gap = side * delta + q(s), rate = side * delta' + q'(s), q quadratic:
-                        # its range over [0, h] from the ends and the vertex.
-                        q0, q1 = _gap(side, 0.0, 0.0, ra[j], rb[j], rc[j], 0.0, backlash, fser,
-                                      cs, r0s, r1s, r2s)
-                        qh, q1h = _gap(side, 0.0, 0.0, ra[j], rb[j], rc[j], h, backlash, fser,
-                                       cs, r0s, r1s, r2s)
-                        q_lo = min(q0, qh)
-                        q_hi = max(q0, qh)
-                        if (q1 < 0.0) != (q1h < 0.0):
-                            sv_ = q1 * h / (q1 - q1h)
-                            qv = q0 + 0.5 * q1 * sv_
-                            q_lo = min(q_lo, qv)
-                            q_hi = max(q_hi, qv)
-                        lo_ = (d_lo if side == 1 else -d_hi) + q_lo
-                        hi_ = (d_hi if side == 1 else -d_lo) + q_hi
-                        rlo = (v_lo if side == 1 else -v_hi) + min(q1, q1h)
-                        rhi = (v_hi if side == 1 else -v_lo) + max(q1, q1h)
+                        # Gap = side * delta + q(s), q = -f (r_j [+ b]) +- c_s R, a quartic:
+                        # its range over [0, h] from its linear part and a bound on the rest.
+                        p0_ = ra[j] if side == 1 else backlash + ra[j]
+                        fq0 = 1.0 + cs * kp[0]
+                        fq1 = cs * kp[1]
+                        fq2 = cs * kp[2]
+                        sr = cs if side == 1 else -cs
+                        q0 = -fq0 * p0_ + sr * rp[0]
+                        q1 = -(fq0 * rb[j] + fq1 * p0_) + sr * rp[1]
+                        q2 = -(fq0 * rc[j] + fq1 * rb[j] + fq2 * p0_) + sr * rp[2]
+                        q3 = -(fq1 * rc[j] + fq2 * rb[j]) + sr * rp[3]
+                        q4 = -fq2 * rc[j] + sr * rp[4]
+                        rest = (abs(q2) + (abs(q3) + abs(q4) * h) * h) * h * h
+                        drest = (2.0 * abs(q2) + (3.0 * abs(q3) + 4.0 * abs(q4) * h) * h) * h
+                        lo_ = (d_lo if side == 1 else -d_hi) + q0 + min(0.0, q1 * h) - rest
+                        hi_ = (d_hi if side == 1 else -d_lo) + q0 + max(0.0, q1 * h) + rest
+                        rlo = (v_lo if side == 1 else -v_hi) + q1 - drest
+                        rhi = (v_hi if side == 1 else -v_lo) + q1 + drest
                         reach = (lo_ <= 0.0) if act[j] == side else (hi_ >= 0.0)
-                        if reach or (rlo <= 0.0 <= rhi):
+                        # A rate that changes sign: a grazing extremum between two nodes, at
+                        # most slack beyond the node range (|rate| <= G over a node interval of
+                        # at most 0.327 h), searched only if it can come within GRAZE of 0.
+                        slack = 0.5 * max(abs(rlo), abs(rhi)) * LOBATTO_GAP * h
+                        graze = ((lo_ - slack <= GRAZE) if act[j] == side
+                                 else (hi_ + slack >= -GRAZE))
+                        if reach or (rlo <= 0.0 <= rhi and graze):
                             gcand[j, si] = 1
                             n_cand += 1
                 best = 1e300
                 slot = -1
                 if n_cand > 0:
                     best, slot, ev_side = _first_event(
-                        act, ra, rb, rc, gscan, gcand, svals, nj, free, kc, ca, m, x, v, fa,
-                        g1, hx, hv, px0, pxs, pxq, xh_re[:nh_use], xh_im[:nh_use],
-                        omh[:nh_use], ste_a, ste_psi, pa, fbar, backlash, fser, cs, r0s, r1s,
-                        r2s, dt)
+                        act, ra, rb, rc, gscan, gcand, svals, nj, ta, nt, hser, ste_a, ste_psi,
+                        pa, fbar, backlash, cs, kp, rp, dt)
                 if slot < 0:
                     break
                 h = best
                 at_bp = False
+                capped = False
                 full = False
             # Mesh force of each pair at the nodes, and the modal oscillators over the piece.
             if nm > 0:
@@ -729,17 +787,20 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
                     dj = xs[jn]
                     if nh > 0:
                         dj -= _ste(ste_a, ste_psi, pa, fbar, s, False)
-                    damp_share = c * vs[jn] / kraw if not free else 0.0
+                    fs_, _, brs, _ = _set_at(cs, kp, rp, s)
+                    kv = kp[0] + (kp[1] + kp[2] * s) * s
+                    damp_share = c * vs[jn] / kv if not free else 0.0
                     # Pair deflection behind the series compliance.
-                    dj = (dj + cs * (r0s + (r1s + r2s * s) * s)) / fser
+                    dj = (dj + brs) / fs_
                     fjn[nj, jn] = w0 + fbar * s
                     for j in range(nj):
-                        if act[j] == 1:
-                            fjn[j, jn] = kk[j] * (dj - ra[j] - (rb[j] + rc[j] * s) * s
-                                                  + damp_share)
-                        elif act[j] == -1:
-                            fjn[j, jn] = kk[j] * (dj + backlash + ra[j]
-                                                  + (rb[j] + rc[j] * s) * s + damp_share)
+                        if act[j] != 0:
+                            kj = ka[j] + (kb[j] + kq[j] * s) * s
+                            rj = ra[j] + (rb[j] + rc[j] * s) * s
+                            if act[j] == 1:
+                                fjn[j, jn] = kj * (dj - rj + damp_share)
+                            else:
+                                fjn[j, jn] = kj * (dj + backlash + rj + damp_share)
                 # Touching pairs of a full step: up to two take the one-loop update below.
                 ja = -1
                 jb = -1
@@ -890,7 +951,9 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
                 de = x
                 if nh > 0:
                     de -= _ste(ste_a, ste_psi, pa, fbar, h, False)
-                _after_event(act, kk, ra, rb, rc, backlash, cs, de, h, slot, ev_side)
+                _after_event(act, ka, kb, kq, ra, rb, rc, backlash, cs, de, h, slot, ev_side)
+            elif capped:
+                tau = tau + h
             elif at_bp:
                 tau = tau_bp
                 lev += 1
@@ -915,10 +978,10 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
             d1 -= _ste(ste_a, ste_psi, phi1, 0.0, 0.0, False)
         kraw = 0.0
         r0s = 0.0
+        u_ = phi1 - cph[cl]
         for j in range(nj):
             if act[j] != 0 and okt[cc, j, cl]:
-                kj = kt[cc, j, cl]
-                u_ = phi1 - cph[cl]
+                kj = k0t[cc, j, cl] + (kst[cc, j, cl] + kqt[cc, j, cl] * u_) * u_
                 rj = r0t[cc, j, cl] + (rst[cc, j, cl] + rqt[cc, j, cl] * u_) * u_
                 kraw += kj
                 r0s += kj * rj if act[j] == 1 else -kj * (backlash + rj)
@@ -931,13 +994,13 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
         for j in range(nj):
             fj = 0.0
             if act[j] != 0 and okt[cc, j, cl]:
-                u_ = phi1 - cph[cl]
+                kj = k0t[cc, j, cl] + (kst[cc, j, cl] + kqt[cc, j, cl] * u_) * u_
                 rj = r0t[cc, j, cl] + (rst[cc, j, cl] + rqt[cc, j, cl] * u_) * u_
                 if act[j] == 1:
-                    fj = kt[cc, j, cl] * (dp - rj + share)
+                    fj = kj * (dp - rj + share)
                     flag = 1
                 else:
-                    fj = kt[cc, j, cl] * (dp + backlash + rj + share)
+                    fj = kj * (dp + backlash + rj + share)
                     if flag == 0:
                         flag = -1
             pair_out[step, j] = fj
@@ -958,16 +1021,3 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, cph, kt, r0t, rst, rqt, 
         f_prev = f_cur
         fz_prev = fz_cur
     st[0] = t
-    st[1] = phi0
-    st[2] = x
-    st[3] = v
-    st[4] = torque[n_steps - 1]
-    st[5] = speed[n_steps - 1]
-    flag = 0
-    for j in range(nj):
-        if act[j] == 1:
-            flag = 1
-        elif act[j] == -1 and flag == 0:
-            flag = -1
-    st[6] = flag
-    st[7] = cycle

@@ -17,7 +17,8 @@ Layout (C cycles, J slots, P cells; all arrays frozen float64 unless said):
 
 - `phase` (P,): cell starts, phase[0] = 0, strictly ascending, < 1. Cell c spans
   [phase[c], phase[c + 1]) and the last one [phase[P - 1], 1).
-- `stiffness` (C, J, P) N/m: k_j, constant inside a cell (finite, >= 0).
+- `stiffness` (C, J, P, 3) N/m: k_j at the start, middle and end of each cell, quadratic in phase
+  inside it like the separation (finite, >= 0). A (C, J, P) array is the constant special case.
 - `separation` (C, J, P, 3) m: r_j at the start ([..., 0]), the middle ([..., 1]) and the end
   ([..., 2]) of each cell, quadratic in phase inside the cell through those three values (so, at
   constant speed, quadratic in time: the dynamics stay exact, the force ramp of a piece being a
@@ -73,7 +74,7 @@ class PairTable:
     """Per-pair stiffness, unloaded separation and contact position over one base pitch (SI)."""
 
     phase: np.ndarray              # (P,) cell starts in [0, 1), phase[0] = 0
-    stiffness: np.ndarray          # (C, J, P) N/m, constant per cell
+    stiffness: np.ndarray          # (C, J, P, 3) N/m at cell start/middle/end
     separation: np.ndarray         # (C, J, P, 3) m at cell start/middle/end, inf: cannot touch
     position: np.ndarray           # (J, P, 2) m along the line of action from A
     tooth_offset: np.ndarray       # (J,) int: pair number m = cycle + tooth_offset[j]
@@ -93,14 +94,18 @@ class PairTable:
                 or np.any(np.diff(ph) <= 0.0):
             bad('phase', np.array2string(ph[:6], precision=6),
                 'must start at 0 and be strictly ascending in [0, 1) (cell starts, -)')
-        k = _frozen(self.stiffness)
+        k = np.asarray(self.stiffness, dtype=float)
         if k.ndim == 2:
-            k = _frozen(k[None])
-        if k.ndim != 3 or k.shape[2] != ph.size or k.shape[1] < 1:
-            bad('stiffness', f'shape {k.shape}', f'must be (cycles, slots, {ph.size}) N/m')
-        n_c, n_j, n_p = k.shape
+            k = k[None]
+        if k.ndim == 3:                         # constant per cell
+            k = np.repeat(k[..., None], 3, axis=-1)
+        if k.ndim != 4 or k.shape[2] != ph.size or k.shape[1] < 1 or k.shape[3] != 3:
+            bad('stiffness', f'shape {k.shape}', f'must be (cycles, slots, {ph.size}, 3) N/m'
+                ' (cell start, middle, end) or (cycles, slots, cells) (constant per cell)')
+        n_c, n_j, n_p = k.shape[:3]
         if not np.all(np.isfinite(k)) or np.any(k < 0.0):
             bad('stiffness', f'min {np.nanmin(k):g}', 'must be finite and >= 0 N/m')
+        k = _frozen(k)
         r = np.asarray(self.separation, dtype=float)
         if r.ndim == 3:
             r = r[None]
@@ -178,8 +183,9 @@ class PairTable:
 
     def stiffness_at(self, phase, cycle=0):
         """Return k_j (..., J) N/m at mesh phase (+ whole cycles) and mesh cycle."""
-        c, cell, _ = self._locate(phase, cycle)
-        return self.stiffness[c, :, cell]
+        c, cell, w = self._locate(phase, cycle)
+        k = self.stiffness[c, :, cell]
+        return quadratic_through(k[..., 0], k[..., 1], k[..., 2], np.asarray(w)[..., None])
 
     def separation_at(self, phase, cycle=0):
         """Return r_j (..., J) m at mesh phase and cycle (inf: cannot touch)."""
@@ -196,10 +202,16 @@ class PairTable:
 
         Zero where the pair cannot touch (the kernel's form; ``separation`` says where).
         """
-        r = self.separation
+        return self._coefficients(self.separation)
+
+    def stiffness_coefficients(self):
+        """Return (k0, k1, k2) (C, J, P) of k = k0 + k1 u + k2 u^2 (zero where it cannot touch)."""
+        return self._coefficients(self.stiffness)
+
+    def _coefficients(self, values):
         width = (self.cell_end - self.phase)[None, None, :]
-        ok = np.isfinite(r[..., 0])
-        a, b, c = (np.where(ok, r[..., i], 0.0) for i in range(3))
+        ok = np.isfinite(self.separation[..., 0])
+        a, b, c = (np.where(ok, values[..., i], 0.0) for i in range(3))
         return a, (4.0 * b - 3.0 * a - c) / width, (2.0 * (a + c) - 4.0 * b) / width ** 2
 
     def position_at(self, phase):
@@ -307,7 +319,7 @@ class PairTable:
             return np.stack([np.where(np.isinf(pts[..., 0]), pts[..., 0], v) for v in b],
                             axis=-1)
 
-        return PairTable(phase=new, stiffness=self.stiffness[..., old],
+        return PairTable(phase=new, stiffness=split(self.stiffness, (w0, 0.5 * (w0 + w1), w1)),
                          separation=split(self.separation, (w0, 0.5 * (w0 + w1), w1)),
                          position=split(self.position, (w0, w1)),
                          tooth_offset=self.tooth_offset, base_pitch=self.base_pitch,
@@ -316,8 +328,10 @@ class PairTable:
                          series_compliance=self.series_compliance)
 
     def total_stiffness(self, cycle=0):
-        """Return the mesh stiffness per cell (C, P) with every touching-capable pair (N/m)."""
-        return np.sum(np.where(np.isfinite(self.separation[..., 0]), self.stiffness, 0.0),
+        """Return the mean mesh stiffness per cell (C, P) of every touching-capable pair (N/m)."""
+        k = self.stiffness
+        mean = (k[..., 0] + 4.0 * k[..., 1] + k[..., 2]) / 6.0          # Simpson: exact
+        return np.sum(np.where(np.isfinite(self.separation[..., 0]), mean, 0.0),
                       axis=1)
 
 

@@ -250,13 +250,13 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
 
     def cell_constants(cell, cyc):
         cc = cyc % table.n_cycles
-        k = [float(v) for v in table.stiffness[cc, :, cell]]
+        kpts = [[float(v) for v in table.stiffness[cc, j, cell]] for j in range(nj)]
         pts = [[float(v) for v in table.separation[cc, j, cell]] for j in range(nj)]
         width = cell_end[cell] - table.phase[cell]
-        return k, pts, float(table.phase[cell]), width
+        return kpts, pts, float(table.phase[cell]), width
 
     def cell_values(t, const):
-        k, pts, start, width = const
+        kpts, pts, start, width = const
         ph = phase_at(t)
         u = ph - math.floor(ph) - start
         if u < -0.5:                             # wrapped at the end of the last cell
@@ -266,6 +266,7 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
         lag = (2.0 * (w - 0.5) * (w - 1.0), -4.0 * w * (w - 1.0), 2.0 * w * (w - 0.5))
         r = [sum(lg * p for lg, p in zip(lag, pts[j])) if pts[j][0] != math.inf
              else math.inf for j in range(nj)]
+        k = [sum(lg * p for lg, p in zip(lag, kpts[j])) for j in range(nj)]
         e = 0.0 if ste is None else float(ste(ph))
         return k, r, e, u / width
 
@@ -300,7 +301,7 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     def events_factory(const):
         evs = []
         for j in range(nj):
-            if const[1][j][0] == math.inf or const[0][j] <= 0.0:
+            if const[1][j][0] == math.inf or max(const[0][j]) <= 0.0:
                 continue
             for side in (1, -1):
                 def ev(t, y, j=j, side=side):

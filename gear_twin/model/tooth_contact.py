@@ -55,14 +55,15 @@ import numpy as np
 
 SLOT_OFFSETS = (1, 0, -1, -2)       # pair number m = cycle + offset; slot s = (phi - offset) p_b
 MAX_CORNER_GAP = 100e-6             # pairs farther apart than this (m) cannot touch (inf)
-# Adaptive cells of the pair table (see adaptive_cells): the pair stiffness within 1 % of its
-# cell value and the separation within 2 nm of its chord up to 2 um of separation, then within
+# Adaptive cells of the pair table (see adaptive_cells): k and r are quadratic in phase inside a
+# cell (through their values at its start, middle and end); the pair stiffness within 0.1 % of
+# that quadratic and the separation within 2 nm of it up to 2 um of separation, then within
 # 0.1 % of it (a corner 50 um away needs no nm accuracy). At these tolerances the static LSTE
-# stays within 3 nm (2 % of its peak-to-peak) and the pair loads within 0.6 % of the load of a
-# 2000-cell uniform reference table, at 0.5, 1 and 2 x the rated load (tested). The cell count
-# is set by k: a piecewise-constant k that varies by 50 % along the path needs about
-# 1 / tolerance cells, so coarser cells would trade accuracy for speed one for one.
-STIFFNESS_TOLERANCE = 1e-2
+# and the pair loads hold those of a 2000-cell uniform reference table (tested, at 0.5, 1 and
+# 2 x the rated load) with 11 cells per base pitch on the paper's pair: the cells a step
+# crosses set the dynamics' cost. (The piecewise-constant k and linear r of the tables before
+# needed 76 cells for a 1 % k tolerance and the same r tolerance.)
+STIFFNESS_TOLERANCE = 1e-3
 SEPARATION_TOLERANCE = 2e-9         # m
 SEPARATION_REFERENCE = 2e-6         # m
 GEARS = ('pinion', 'wheel')
@@ -959,9 +960,9 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
     are always boundaries. Between them a cell is grown greedily over a fine grid of n_fine
     points per base pitch while, for every slot that can touch in it,
     - the pair stiffness k_j (``table_stiffness`` at the pair loads of the design load
-      ``load``, default the rated F_bn) stays within stiffness_tolerance (relative) of its
-      value at the cell centre (what the table stores; the centre's loads interpolated
-      between the fine points), and
+      ``load``, default the rated F_bn) stays within stiffness_tolerance (relative) of the
+      quadratic through its values at the cell's start, middle and end (what the table
+      stores), and
     - the separation r_j stays within separation_tolerance (m) of the quadratic through its
       values at the cell's start, middle and end (the table's interpolation; cells span an even
       number of fine intervals, so the middle is a fine point), the tolerance growing beyond
@@ -1008,10 +1009,7 @@ def adaptive_cells(gearset, geom, comp, stiffness_tolerance=STIFFNESS_TOLERANCE,
             # Largest e with every check passing on [i, e] (the checks only get harder as the
             # cell grows): bisection over even e - i between i + 2 (always accepted) and n.
             def ok(e):
-                pc = 0.5 * (ph[i] + ph[e])
-                f_c = [np.interp(pc, ph, f_fine[:, j]) for j in range(f_fine.shape[1])]
-                kc = table_stiffness(comp, slot_positions(geom, pc), np.array(f_c), load, c_s)
-                dk = np.abs(k[i:e + 1] - kc) <= stiffness_tolerance * kc
+                dk = _interp_error(k, i, e) <= stiffness_tolerance * k[i:e + 1]
                 if not np.all(dk[:, can]):
                     return False
                 err = _interp_error(r, i, e)
@@ -1041,7 +1039,7 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     Return the gear_twin.model.pairs.PairTable of the gear set (the ``ltca`` stiffness model).
 
     Slots SLOT_OFFSETS (approach, path, path/recess, far recess); per cell the pair stiffness
-    k_j (constant, at the cell centre), the separation r_j at the cell's start, middle and end
+    k_j at the cell's start, middle and end (quadratic inside), the separation r_j at the cell's start, middle and end
     (quadratic inside: corner gap + relief + deviations; inf outside the zone where the corner
     gap <= max_gap) and
     the position s_j. The body coupling (FE basis: the median cross compliance; analytic: the
@@ -1084,10 +1082,15 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     c_s = series_compliance(comp)
     n_p, n_j = s_mid.shape
     series = _table_has_series()
-    f_mid = design_loads(_without_deviations(gearset), geom, comp, mids, load)   # (P, J)
-    k = table_stiffness(comp, s_mid, f_mid, load, c_s if series else 0.0)
-    k = np.where(can, k, 0.0)
-    stiff = np.broadcast_to(k.T[None], (n_c, n_j, n_p))
+    plain = _without_deviations(gearset)
+    k = []
+    for at in (cells, mids, ends):
+        s_at = slot_positions(geom, at)
+        f_at = design_loads(plain, geom, comp, at, load)                 # (P, J)
+        k.append(np.where(can, table_stiffness(comp, s_at, f_at, load,
+                                               c_s if series else 0.0), 0.0))
+    k = np.stack(k, axis=-1)                                             # (P, J, 3)
+    stiff = np.broadcast_to(np.moveaxis(k, 0, 1)[None], (n_c, n_j, n_p, 3))
     extra = {'series_compliance': c_s} if series else {}
     pos = np.stack([slot_positions(geom, cells).T, slot_positions(geom, ends).T], axis=-1)
     return PairTable(phase=cells, stiffness=stiff, separation=np.moveaxis(sep, 2, 1),
