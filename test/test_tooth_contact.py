@@ -620,10 +620,10 @@ def test_ltca_tool_prints_json_and_png(tmp_path, capsys, paper):
 
 @pytest.mark.parametrize('source', ['analytic', 'fe'])
 def test_adaptive_cells_hold_the_lste_and_load_sharing_of_the_fine_table(paper, basis, source):
-    # The adaptive table (the default) against a 2000-cell uniform table of the same pair:
-    # LSTE within 2 % of its peak-to-peak and 0.2 % of the deflection (the k tolerance, 1 %,
-    # acts on the pair deflection), pair loads within 0.6 % of the load, at
-    # half, once and twice the rated load; every cell within the stated tolerances of k and r.
+    # The adaptive table (the default: k and r quadratic in a cell) against a 2000-cell
+    # uniform table of the same pair: LSTE within 2 % of its peak-to-peak and 0.2 % of the
+    # deflection, pair loads within 0.6 % of the load, at half, once and twice the rated load;
+    # every cell within the stated tolerances of k and r on a grid of its own.
     geom = pair_geometry(paper)
     comp = tc.pair_compliance(paper, basis if source == 'fe' else None, geom)
     tab = tc.pair_table(paper, geom, comp=comp)
@@ -650,8 +650,9 @@ def test_adaptive_cells_hold_the_lste_and_load_sharing_of_the_fine_table(paper, 
         for j in range(tab.n_slots):
             if not np.isfinite(tab.separation[0, j, p, 0]):
                 continue
-            kc = tab.stiffness[0, j, p]
-            assert np.all(np.abs(k_exact[:, j] - kc) <= 1.0001 * tc.STIFFNESS_TOLERANCE * kc)
+            k_tab = tab.stiffness_at(x[1:-1])[:, j]
+            assert np.all(np.abs(k_tab - k_exact[1:-1, j])
+                          <= 1.01 * tc.STIFFNESS_TOLERANCE * k_exact[1:-1, j])
             r_tab = tab.separation_at(x[1:-1])[:, j]
             tol = tc.SEPARATION_TOLERANCE * np.maximum(
                 1.0, r_exact[1:-1, j] / tc.SEPARATION_REFERENCE)

@@ -1021,3 +1021,16 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
         f_prev = f_cur
         fz_prev = fz_cur
     st[0] = t
+    st[1] = phi0
+    st[2] = x
+    st[3] = v
+    st[4] = torque[n_steps - 1]
+    st[5] = speed[n_steps - 1]
+    flag = 0
+    for j in range(nj):
+        if act[j] == 1:
+            flag = 1
+        elif act[j] == -1 and flag == 0:
+            flag = -1
+    st[6] = flag
+    st[7] = cycle
