@@ -63,8 +63,8 @@ from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
 from gear_twin.model.pair_kernel import (_modal_piece_upward, expm_at as _k_expm_at,
-                                         expm_params as _k_expm_params, modal_taylor_update,
-                                         HCAP_OMEGA, NT_MAX, pair_kernel,
+                                         expm_params as _k_expm_params, HCAP_OMEGA,
+                                         modal_taylor_update, NT_MAX, pair_kernel,
                                          PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
@@ -669,7 +669,7 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
     """Return the pair kernel's argument list (the state's own arrays, fresh scratch)."""
     t = model._tables
     nm, nj = model.n_modes, model.pairs.n_slots
-    nn, nh = LOBATTO.size, t['ste_a'].size
+    nn = LOBATTO.size
     args = [model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
             model.pairs.series_compliance, 1.0 / model.base_radius_pinion,
             model.pinion_teeth / (2.0 * math.pi), t['hcap'], t['cph'], t['k0t'], t['kst'],

@@ -1039,9 +1039,8 @@ def pair_table(gearset, geom=None, iso=None, basis=None, torque=None, n_cells=No
     Return the gear_twin.model.pairs.PairTable of the gear set (the ``ltca`` stiffness model).
 
     Slots SLOT_OFFSETS (approach, path, path/recess, far recess); per cell the pair stiffness
-    k_j at the cell's start, middle and end (quadratic inside), the separation r_j at the cell's start, middle and end
-    (quadratic inside: corner gap + relief + deviations; inf outside the zone where the corner
-    gap <= max_gap) and
+    k_j and the separation r_j at the cell's start, middle and end (both quadratic inside; r:
+    corner gap + relief + deviations, inf outside the zone where the corner gap <= max_gap) and
     the position s_j. The body coupling (FE basis: the median cross compliance; analytic: the
     blank twist) is the table's series_compliance c_s, and k_j = 1 / (c_jj - c_s): the table
     is piecewise linear in delta: the contact term of k_j is linearised (secant) at the pair's
