@@ -57,6 +57,35 @@ def relief_table(gearset, n_cells=24, relief=5e-6, series=0.0):
                      label='synthetic relief', series_compliance=series)
 
 
+def quadratic_table(gearset, n_cells=7, relief=5e-6, series=1e-9):
+    """
+    Return a synthetic table whose k and r are quadratic inside each (wide) cell.
+
+    Three slots as relief_table; parabolic tip relief over 30 % of the path at either end and
+    a stiffness parabola over the path, both given by their values at each cell's start,
+    middle and end (the PairTable's quadratic through them is the model integrated).
+    """
+    geom = pair_geometry(gearset)
+    iso = iso_mesh_stiffness(gearset, geom)
+    p_b, g_a = geom.base_pitch, geom.path_of_contact
+    cells = np.linspace(0.0, 1.0, n_cells, endpoint=False)
+    ends = np.concatenate([cells[1:], [1.0]])
+    at = np.stack([cells, 0.5 * (cells + ends), ends], axis=-1)          # (P, 3)
+    pos3 = np.stack([(at + j - 1) * p_b for j in range(3)])              # (J, P, 3)
+    length = 0.3 * g_a
+    r = relief * (np.maximum(0.0, (length - pos3) / length) ** 2
+                  + np.maximum(0.0, (pos3 - (g_a - length)) / length) ** 2) \
+        + 0.01 * np.maximum(0.0, -pos3) + 0.01 * np.maximum(0.0, pos3 - g_a)
+    r[np.max(r, axis=-1) > 40e-6] = np.inf
+    u = pos3 / g_a
+    k = iso.single * (0.7 + 0.5 * np.maximum(0.0, 1.0 - (2.0 * u - 1.0) ** 2))
+    return PairTable(phase=cells, stiffness=k[None], separation=r[None],
+                     position=pos3[..., [0, 2]], tooth_offset=[1, 0, -1], base_pitch=p_b,
+                     path_of_contact=g_a, pinion_teeth=geom.pinion.teeth,
+                     wheel_teeth=geom.wheel.teeth, label='synthetic quadratic',
+                     series_compliance=series)
+
+
 def synthetic_participation(table, n_modes):
     """Per-pair participation (J, P, 2, N) smooth in the contact position."""
     s = table.position / table.path_of_contact                   # (J, P, 2)
@@ -157,6 +186,37 @@ def test_relief_extended_contact_series_compliance_against_solve_ivp(gearset):
     touching = np.abs(block.pair_force) > 0.0
     assert np.any(touching[:, 0]) and np.any(touching.sum(axis=1) == 1)
     assert np.any(block.contact == 0) and np.any(block.contact == -1)
+
+
+@pytest.mark.parametrize('rate', [50000.0, 4000.0])
+def test_quadratic_cells_against_solve_ivp(gearset, rate):
+    # k and r quadratic inside wide cells (a step's pieces solved by their Taylor series),
+    # series compliance, 20 um backlash, 3 modes, near the resonance; at 4 kHz (250 us steps)
+    # a step is longer than the series' piece cap and is split into capped pieces.
+    gs = gearset.with_model(stiffness_model='square_wave', backlash=20e-6, internal_rate=rate)
+    table = quadratic_table(gs)
+    assert np.ptp(table.stiffness, axis=-1).max() > 0.05 * table.stiffness.max()
+    model = with_pairs(build_model(gs, modal=modes(3)), table, synthetic_participation(table, 3))
+    assert (model._tables['hcap'] < model.dt) == (rate < 10000.0)
+    torque, speed = run_inputs(gs, 160, 5800.0, ripple=1.3, f_ripple=1500.0, rate=rate)
+    st = DynamicsState(model)
+    st.reset(torque=torque[0], phase=0.3)
+    ref_state = DynamicsState(model)
+    ref_state.reset(torque=torque[0], phase=0.3)
+    block = advance(model, st, torque, speed)
+    # At 250 us steps through the resonance the reference itself moves by 1.6e-8 of the peak
+    # between rtol 1e-10 and 1e-12 (measured), the kernel is within 2.7e-8 of the latter.
+    compare(block, solve_pair_reference(model, ref_state, torque, speed),
+            2e-8 if rate > 1e4 else 1e-7)
+    assert np.any(block.contact == 0) and np.any(np.abs(block.pair_force[:, 0]) > 0.0)
+    if rate < 1e4:
+        # The series is exact: a 4x shorter piece cap gives the same trajectory to rounding.
+        model._tables['hcap'] /= 4.0
+        st = DynamicsState(model)
+        st.reset(torque=torque[0], phase=0.3)
+        short = advance(model, st, torque, speed)
+        np.testing.assert_allclose(short.deflection, block.deflection, rtol=0,
+                                   atol=1e-12 * np.max(np.abs(block.deflection)))
 
 
 def test_ltca_table_many_modes_against_solve_ivp(gearset):

@@ -216,7 +216,9 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     Integrate the pair model (MeshModel with `pairs`) with scipy's solve_ivp: a second method.
 
     The right-hand side evaluates F(delta, phi) = sum_j k_j max(0, delta_p - r_j) (drive flank)
-    and its mirror on the back flank straight from the PairTable (no touching-set bookkeeping),
+    and its mirror on the back flank straight from the PairTable's cell values (k_j and r_j by
+    Lagrange interpolation through the cell's start, middle and end values: a different form
+    from the kernel's Taylor coefficients; no touching-set bookkeeping),
     the damping c x' while any pair touches, and the body modes forced by each pair's force at
     its participation. Segments end at the samples and the table's cell boundaries; every
     pair's gap on either flank is a terminal event (the force has a kink there, the damping a
