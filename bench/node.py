@@ -71,6 +71,7 @@ def synthetic_basis(gs, n_modes=20, n_s=21, n_p=200, n_v=64):
     from gear_twin.fe.basis import fe_hash, FORMAT_VERSION, ModalBasis
     from gear_twin.model.geometry import pair_geometry
     from gear_twin.model.mesh_stiffness import iso_mesh_stiffness
+    from gear_twin.model.tooth_contact import rated_normal_force
     g = pair_geometry(gs)
     rng = np.random.default_rng(7)
     s = np.linspace(0.0, g.path_of_contact, n_s)
@@ -92,7 +93,8 @@ def synthetic_basis(gs, n_modes=20, n_s=21, n_p=200, n_v=64):
         surface_mode_shapes=np.zeros((n_modes, n_v, 3), np.float32),
         surface_vm_unit=np.zeros((n_s, 2, n_v), np.float32), format_version=FORMAT_VERSION,
         config_hash=fe_hash(gs, 'synthetic', 1, n_modes, n_s), gearset_hash='',
-        software='{}', mesh_stats=json.dumps({'preset': 'synthetic', 'order': 1}))
+        software='{}', mesh_stats=json.dumps({'preset': 'synthetic', 'order': 1}),
+        design_load=rated_normal_force(gs, g))    # its curve is the gear set's own (no recompute)
 
 
 class Encoder:
