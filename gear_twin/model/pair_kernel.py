@@ -732,6 +732,17 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                     v_lo = min(v_lo, gscan[1, jn])
                     v_hi = max(v_hi, gscan[1, jn])
                 n_cand = 0
+                # A cheap bound on how far any gap can move over the piece: the node range of
+                # delta, |delta'| h (between nodes) and the drift of f = 1 + c_s K and c_s R
+                # (per flank the drift of its r); a flank farther than that from 0 on its own
+                # side keeps its state and is not looked at further.
+                fq0 = 1.0 + cs * kp[0]
+                fq1 = cs * kp[1]
+                fq2 = cs * kp[2]
+                d_f = abs(fq1) * h + abs(fq2) * h * h
+                d_r = cs * (abs(rp[1]) + (abs(rp[2]) + (abs(rp[3]) + abs(rp[4]) * h) * h)
+                            * h) * h
+                move = (d_hi - d_lo) + max(abs(v_lo), abs(v_hi)) * h + d_r + 2.0 * GRAZE
                 for j in range(nj):
                     for si in range(2):
                         side = 1 - 2 * si
@@ -741,11 +752,13 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                         # Gap = side * delta + q(s), q = -f (r_j [+ b]) +- c_s R, a quartic:
                         # its range over [0, h] from its linear part and a bound on the rest.
                         p0_ = ra[j] if side == 1 else backlash + ra[j]
-                        fq0 = 1.0 + cs * kp[0]
-                        fq1 = cs * kp[1]
-                        fq2 = cs * kp[2]
                         sr = cs if side == 1 else -cs
                         q0 = -fq0 * p0_ + sr * rp[0]
+                        g0 = (gscan[0, 0] if side == 1 else -gscan[0, 0]) + q0
+                        d_p = (abs(rb[j]) + abs(rc[j]) * h) * h
+                        far = move + (fq0 + d_f) * d_p + d_f * abs(p0_)
+                        if (g0 > far) if act[j] == side else (g0 < -far):
+                            continue
                         q1 = -(fq0 * rb[j] + fq1 * p0_) + sr * rp[1]
                         q2 = -(fq0 * rc[j] + fq1 * rb[j] + fq2 * p0_) + sr * rp[2]
                         q3 = -(fq1 * rc[j] + fq2 * rb[j]) + sr * rp[3]
