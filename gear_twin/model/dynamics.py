@@ -62,10 +62,8 @@ import math
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import (_modal_piece_upward, expm_at as _k_expm_at,
-                                         expm_params as _k_expm_params, HCAP_OMEGA,
-                                         modal_taylor_update, NT_MAX, pair_kernel,
-                                         PIECE_TAYLOR_TERMS, TQ_BINS)
+from gear_twin.model.pair_kernel import (_modal_piece_upward, HCAP_OMEGA, modal_taylor_update,
+                                         NT_MAX, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -916,6 +914,35 @@ _kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model=
                          _nrt=False)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
                      inline='always', _nrt=False)
+
+
+@_inline
+def _k_expm_params(k, c, m):
+    """Return (a, b2, b) of the closed form e^{A s}: a = -c/2m, b2 = k/m - a^2, b = sqrt|b2|."""
+    a = -0.5 * c / m
+    b2 = k / m - a * a
+    return a, b2, math.sqrt(abs(b2))
+
+
+@_inline
+def _k_expm_at(a, b2, b, km, s):
+    """
+    Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22).
+
+    From _k_expm_params (km = k/m): a piece computes them once (the inlined copies of one
+    formula had each its square roots hoisted to every piece, measured).
+    """
+    if b2 > 0.0:
+        cs = math.cos(b * s)
+        sn = math.sin(b * s) / b
+    elif b2 < 0.0:
+        cs = math.cosh(b * s)
+        sn = math.sinh(b * s) / b
+    else:
+        cs = 1.0
+        sn = s
+    ea = math.exp(a * s)
+    return ea * (cs - a * sn), ea * sn, -ea * km * sn, ea * (cs + a * sn)
 
 
 @_inline

@@ -76,35 +76,6 @@ _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='num
 
 
 @_inline
-def expm_params(k, c, m):
-    """Return (a, b2, b) of the closed form e^{A s}: a = -c/2m, b2 = k/m - a^2, b = sqrt|b2|."""
-    a = -0.5 * c / m
-    b2 = k / m - a * a
-    return a, b2, math.sqrt(abs(b2))
-
-
-@_inline
-def expm_at(a, b2, b, km, s):
-    """
-    Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22).
-
-    From expm_params (km = k/m): a piece computes them once (the inlined copies of one
-    formula had each its square roots hoisted to every piece, measured).
-    """
-    if b2 > 0.0:
-        cs = math.cos(b * s)
-        sn = math.sin(b * s) / b
-    elif b2 < 0.0:
-        cs = math.cosh(b * s)
-        sn = math.sinh(b * s) / b
-    else:
-        cs = 1.0
-        sn = s
-    ea = math.exp(a * s)
-    return ea * (cs - a * sn), ea * sn, -ea * km * sn, ea * (cs + a * sn)
-
-
-@_inline
 def _cell(cph, n_cells, guess, ph):
     """Index of the cell holding phase ph: forward from guess, else by bisection."""
     if 0 <= guess < n_cells and cph[guess] <= ph:
