@@ -626,14 +626,16 @@ def advance(model, state, torque, speed):
     if np.any(speed < 0.0):
         raise ValueError(f'advance: speed = {speed.min():g} rad/s: allowed range [0, inf)'
                          ' (the mesh phase runs forward)')
+    if model.pairs is not None:
+        return _advance_pairs(model, state, torque, speed)
+    # Output arrays only for the kernel that fills them: an unused (n, N) block is a fresh
+    # allocation whose pages the next one faults in again (~100 ns a step with 20 modes).
     n = torque.size
     nm = model.n_modes
     t = model._tables
     out = np.empty((7, n))
     contact = np.empty(n, dtype=np.int8)
     modal_q = np.empty((n, nm))
-    if model.pairs is not None:
-        return _advance_pairs(model, state, torque, speed)
     if n == 0:
         return _block(model, out, contact, modal_q, torque)
     if state.last_torque is None:
@@ -676,7 +678,7 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
             t['Edt_re'], t['Edt_im'], t['nodes'], t['C'], t['ifact'], state._st, state._act,
             state._er, state._ei, torque, speed, out, pair_out, contact, modal_q,
             np.empty(nn), np.empty(nn), np.empty(nn),                  # xs, vs, svals
-            *(np.empty(nj) for _ in range(6)),                         # ra rb rc ka kb kq
+            *(np.empty(nj) for _ in range(8)),          # ra rb rc ka kb kq kend rend
             np.empty(3), np.empty(5), np.empty(NT_MAX), np.empty(NT_MAX),   # kp rp ta es
             np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
             np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm),

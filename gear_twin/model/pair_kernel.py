@@ -161,15 +161,15 @@ def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
     ta[0] = x
     ta[1] = v * h
     big = abs(ta[0]) + abs(ta[1])
-    nt = ta.size
     bm2 = 0.0               # b_{n-2}
     bm1 = 0.0               # b_{n-1}
     b0 = ta[0]              # b_n
     b1 = ta[1]              # b_{n+1}
-    for n in range(ta.size - 2):
+    # The five coefficients with polynomial forcing, then the homogeneous rest in a loop of
+    # its own (a forcing select inside the one loop kept it from being scheduled: 2x slower).
+    for n in range(5):
         fl = float(n)
-        g = q0 if n == 0 else (q1 if n == 1 else (q2 if n == 2 else (
-            q3 if n == 3 else (q4 if n == 4 else 0.0))))
+        g = q0 if n == 0 else (q1 if n == 1 else (q2 if n == 2 else (q3 if n == 3 else q4)))
         if nh > 0:
             g += k0 * es[n] + (k1 * es[n - 1] if n >= 1 else 0.0) \
                 + (k2 * es[n - 2] if n >= 2 else 0.0)
@@ -177,8 +177,7 @@ def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
         an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
         bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
         cn = k1 + f2 * cd * (fl - 1.0)
-        pn = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn
-        b = pn - an * b1
+        b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
         ta[n + 2] = b
         bm2 = bm1
         bm1 = b0
@@ -187,7 +186,28 @@ def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
         ab = abs(b)
         if ab > big:
             big = ab
-        if n >= 4 and ab + abs(b0) <= SERIES_TOL * big:
+    if abs(b1) + abs(b0) <= SERIES_TOL * big:
+        return 7
+    nt = ta.size
+    for n in range(5, ta.size - 2):
+        fl = float(n)
+        g = 0.0
+        if nh > 0:
+            g = k0 * es[n] + k1 * es[n - 1] + k2 * es[n - 2]
+        dn = den0 * RECIP2[n]
+        an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
+        bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
+        cn = k1 + f2 * cd * (fl - 1.0)
+        b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
+        ta[n + 2] = b
+        bm2 = bm1
+        bm1 = b0
+        b0 = b1
+        b1 = b
+        ab = abs(b)
+        if ab > big:
+            big = ab
+        if ab + abs(b0) <= SERIES_TOL * big:
             nt = n + 3
             break
     return nt
@@ -347,6 +367,75 @@ def modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei):
         qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
         ar += qr * b0[i]
         ai += qi * b0[i]
+        qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+        ar += qr * er[i] - qi * ei[i]
+        ai += qr * ei[i] + qi * er[i]
+        er[i] = ar if abs(ar) >= TINY else 0.0
+        ei[i] = ai if abs(ai) >= TINY else 0.0
+
+
+@_inline
+def modal_taylor_update_pairs(prn, pin, lam_re, lam_im, h, abm, ja, jb, n_touch, pa0, psa, pb0,
+                              psb, ifact, er, ei):
+    """
+    modal_taylor_update of a piece with at most two touching pairs, b_m formed in the loop.
+
+    b_m of mode i = sum over the pairs j in (ja, jb) of p0_j[i] abm[j, 0, m] + ps_j[i]
+    abm[j, 1, m] (abm: the mode-free monomial coefficients of each pair's force and of the
+    force times the phase), and z = lambda h: one loop over the modes with no b_m arrays (the
+    per-m loops and their set-up cost more than the arithmetic at 20 modes).
+    """
+    a0 = abm[ja, 0, 0] if n_touch > 0 else 0.0
+    a1 = abm[ja, 0, 1] if n_touch > 0 else 0.0
+    a2 = abm[ja, 0, 2] if n_touch > 0 else 0.0
+    a3 = abm[ja, 0, 3] if n_touch > 0 else 0.0
+    a4 = abm[ja, 0, 4] if n_touch > 0 else 0.0
+    c0 = abm[ja, 1, 0] if n_touch > 0 else 0.0
+    c1 = abm[ja, 1, 1] if n_touch > 0 else 0.0
+    c2 = abm[ja, 1, 2] if n_touch > 0 else 0.0
+    c3 = abm[ja, 1, 3] if n_touch > 0 else 0.0
+    c4 = abm[ja, 1, 4] if n_touch > 0 else 0.0
+    d0 = abm[jb, 0, 0] if n_touch > 1 else 0.0
+    d1 = abm[jb, 0, 1] if n_touch > 1 else 0.0
+    d2 = abm[jb, 0, 2] if n_touch > 1 else 0.0
+    d3 = abm[jb, 0, 3] if n_touch > 1 else 0.0
+    d4 = abm[jb, 0, 4] if n_touch > 1 else 0.0
+    e0 = abm[jb, 1, 0] if n_touch > 1 else 0.0
+    e1 = abm[jb, 1, 1] if n_touch > 1 else 0.0
+    e2 = abm[jb, 1, 2] if n_touch > 1 else 0.0
+    e3 = abm[jb, 1, 3] if n_touch > 1 else 0.0
+    e4 = abm[jb, 1, 4] if n_touch > 1 else 0.0
+    f4 = ifact[4]
+    f3 = ifact[3]
+    f2 = ifact[2]
+    for i in range(lam_re.size):
+        qa = pa0[i]
+        sa = psa[i]
+        qb = pb0[i]
+        sb = psb[i]
+        b0 = qa * a0 + sa * c0 + qb * d0 + sb * e0
+        b1 = qa * a1 + sa * c1 + qb * d1 + sb * e1
+        b2 = qa * a2 + sa * c2 + qb * d2 + sb * e2
+        b3 = qa * a3 + sa * c3 + qb * d3 + sb * e3
+        b4 = qa * a4 + sa * c4 + qb * d4 + sb * e4
+        zr_ = lam_re[i] * h
+        zi_ = lam_im[i] * h
+        qr = prn[i]
+        qi = pin[i]
+        ar = qr * b4
+        ai = qi * b4
+        qr, qi = zr_ * qr - zi_ * qi + f4, zr_ * qi + zi_ * qr
+        ar += qr * b3
+        ai += qi * b3
+        qr, qi = zr_ * qr - zi_ * qi + f3, zr_ * qi + zi_ * qr
+        ar += qr * b2
+        ai += qi * b2
+        qr, qi = zr_ * qr - zi_ * qi + f2, zr_ * qi + zi_ * qr
+        ar += qr * b1
+        ai += qi * b1
+        qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
+        ar += qr * b0
+        ai += qi * b0
         qr, qi = zr_ * qr - zi_ * qi + 1.0, zr_ * qi + zi_ * qr
         ar += qr * er[i] - qi * ei[i]
         ai += qr * ei[i] + qi * er[i]
@@ -523,8 +612,8 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, ta, nt, hser, ste_a, 
 def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt, r0t, rst, rqt,
                 okt, ste_a, ste_psi, lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes,
                 cmat, ifact, st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
-                xs, vs, svals, ra, rb, rc, ka, kb, kq, kp, rp, ta, es, uu, bm, pr, pi, zr, zi,
-                tq_re, tq_im, tq_n, fjn, abm, gscan, gcand):
+                xs, vs, svals, ra, rb, rc, ka, kb, kq, kend, rend, kp, rp, ta, es, uu, bm, pr, pi,
+                zr, zi, tq_re, tq_im, tq_n, fjn, abm, gscan, gcand):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
@@ -556,6 +645,11 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
     fz_prev = st[5] * z1_2pi
     cycle = st[7]
     cl = -1
+    # The pair states carry over from one step to the next when the step ended inside the cell
+    # the next one starts in (same cycle): its last piece's event scan covered the step end.
+    # The first step of a block, a step that ended on a cell boundary and a step forced through
+    # after MAX_EVENTS classify the pairs again from their gaps.
+    carry = False
 
     for step in range(n_steps):
         f_cur = torque[step] * rb1inv
@@ -567,7 +661,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
         base = 0.0
         tau = 0.0
         n_events = 0
-        classify = True          # classify the pairs from their gaps (tolerant) at the start
+        classify = not carry     # classify the pairs from their gaps (tolerant) at the start
         while tau < dt:
             tau_bp = 1e300
             if fbar > 0.0:
@@ -888,26 +982,12 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                                 sb += cf * fjn[nj, jn]
                             abm[j, 0, mm] = sa * h
                             abm[j, 1, mm] = sb * h
-                    for mm in range(NN):
-                        bmm = bm[mm]
-                        for i in range(nm):
-                            bmm[i] = 0.0
-                        for j in range(nj):
-                            if act[j] == 0:
-                                continue
-                            a_ = abm[j, 0, mm]
-                            b_ = abm[j, 1, mm]
-                            p0 = p0t[j, lev]
-                            ps = pst[j, lev]
-                            for i in range(nm):
-                                bmm[i] += p0[i] * a_ + ps[i] * b_
-                    for i in range(nm):
-                        zr[i] = lam_re[i] * h
-                        zi[i] = lam_im[i] * h
                     zmax = lam_abs_max * h
-                    if zmax <= 1.5:
+                    taylor = zmax <= 1.5
+                    if taylor:
                         # phi_5(lambda h) = sum_q tq[q] (h / dt)^q, tq[q] = (lambda dt)^q / (q+5)!;
-                        # the term count of the bin of h / dt (tabulated for its upper end).
+                        # the term count of the bin of h / dt (tabulated for its upper end); two
+                        # terms a pass over the modes.
                         th = h / dt
                         n_terms = tq_n[min(int(th * TQ_BINS), TQ_BINS - 1)]
                         prn = pr[nn]
@@ -916,16 +996,54 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                             prn[i] = tq_re[0, i]
                             pin[i] = 0.0
                         thq = 1.0
-                        for q in range(1, n_terms):
-                            thq *= th
+                        q = 1
+                        while q + 1 < n_terms:
+                            t1 = thq * th
+                            t2 = t1 * th
+                            tr = tq_re[q]
+                            ti = tq_im[q]
+                            tr2 = tq_re[q + 1]
+                            ti2 = tq_im[q + 1]
+                            for i in range(nm):
+                                prn[i] += tr[i] * t1 + tr2[i] * t2
+                                pin[i] += ti[i] * t1 + ti2[i] * t2
+                            thq = t2
+                            q += 2
+                        if q < n_terms:
+                            t1 = thq * th
                             tr = tq_re[q]
                             ti = tq_im[q]
                             for i in range(nm):
-                                prn[i] += tr[i] * thq
-                                pin[i] += ti[i] * thq
-                        modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei)
+                                prn[i] += tr[i] * t1
+                                pin[i] += ti[i] * t1
+                    if taylor and n_touch <= 2:
+                        jb_ = jb if n_touch > 1 else ja
+                        ja_ = ja if n_touch > 0 else 0
+                        jb_ = jb_ if n_touch > 0 else 0
+                        modal_taylor_update_pairs(pr[nn], pi[nn], lam_re, lam_im, h, abm, ja_,
+                                                  jb_, n_touch, p0t[ja_, lev], pst[ja_, lev],
+                                                  p0t[jb_, lev], pst[jb_, lev], ifact, er, ei)
                     else:
-                        _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
+                        for mm in range(NN):
+                            bmm = bm[mm]
+                            for i in range(nm):
+                                bmm[i] = 0.0
+                            for j in range(nj):
+                                if act[j] == 0:
+                                    continue
+                                a_ = abm[j, 0, mm]
+                                b_ = abm[j, 1, mm]
+                                p0 = p0t[j, lev]
+                                ps = pst[j, lev]
+                                for i in range(nm):
+                                    bmm[i] += p0[i] * a_ + ps[i] * b_
+                        for i in range(nm):
+                            zr[i] = lam_re[i] * h
+                            zi[i] = lam_im[i] * h
+                        if taylor:
+                            modal_taylor_update(pr[nn], pi[nn], zr, zi, bm, ifact, er, ei)
+                        else:
+                            _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
             x = xs[nn - 1]
             v = vs[nn - 1]
             if slot >= 0:
@@ -960,15 +1078,26 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
         d1 = x
         if nh > 0:
             d1 -= _ste(ste_a, ste_psi, phi1, 0.0, 0.0, False)
+        # Same cell and cycle as the last piece: its k_j and r_j at its end (offset h), else the
+        # table's at phi1.
+        carry = cl == lev and wraps == base and n_events < MAX_EVENTS
         kraw = 0.0
         r0s = 0.0
         u_ = phi1 - cph[cl]
         for j in range(nj):
+            kj = 0.0
+            rj = 0.0
             if act[j] != 0 and okt[cc, j, cl]:
-                kj = k0t[cc, j, cl] + (kst[cc, j, cl] + kqt[cc, j, cl] * u_) * u_
-                rj = r0t[cc, j, cl] + (rst[cc, j, cl] + rqt[cc, j, cl] * u_) * u_
+                if carry:
+                    kj = ka[j] + (kb[j] + kq[j] * h) * h
+                    rj = ra[j] + (rb[j] + rc[j] * h) * h
+                else:
+                    kj = k0t[cc, j, cl] + (kst[cc, j, cl] + kqt[cc, j, cl] * u_) * u_
+                    rj = r0t[cc, j, cl] + (rst[cc, j, cl] + rqt[cc, j, cl] * u_) * u_
                 kraw += kj
                 r0s += kj * rj if act[j] == 1 else -kj * (backlash + rj)
+            kend[j] = kj
+            rend[j] = rj
         fser = 1.0 + cs * kraw
         kc = kraw / fser
         dp = (d1 + cs * r0s) / fser
@@ -978,8 +1107,8 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
         for j in range(nj):
             fj = 0.0
             if act[j] != 0 and okt[cc, j, cl]:
-                kj = k0t[cc, j, cl] + (kst[cc, j, cl] + kqt[cc, j, cl] * u_) * u_
-                rj = r0t[cc, j, cl] + (rst[cc, j, cl] + rqt[cc, j, cl] * u_) * u_
+                kj = kend[j]
+                rj = rend[j]
                 if act[j] == 1:
                     fj = kj * (dp - rj + share)
                     flag = 1
