@@ -350,3 +350,213 @@ def test_ltca_quasi_static_load_sharing_and_k_with_the_design_relief(gearset):
     # Load sharing moves between the pairs over the run (not one pair throughout).
     assert np.ptp(block.pair_force[idx[settled]], axis=0).max() > 0.3 * force
     assert block.dynamic_factor.max() <= 1.05 and block.dynamic_factor.min() >= 0.95
+
+
+def fe_like_basis(table, n_modes, nodes=13, seed=5, s_extra=()):
+    """
+    Return a basis stand-in (s_grid, participation (N, S, 2)) piecewise linear in s.
+
+    Random values on `nodes` s nodes over the path of contact (plus s_extra): every node a
+    kink, of both signs and of the size of the values (an FE participation's are milder).
+    """
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(seed)
+    s = np.unique(np.concatenate([np.linspace(0.0, table.path_of_contact, nodes), s_extra]))
+    part = rng.uniform(0.1, 0.5, (n_modes, s.size, 2))
+    return SimpleNamespace(s_grid=s, participation=part)
+
+
+def kinked_model(gs, table, n_modes, basis):
+    from gear_twin.model.dynamics import pair_participation_from_basis
+
+    ms = ModalSet(np.array([1631.48, 2500.0, 7000.0, 11000.0][:n_modes]), np.full(n_modes, 0.02),
+                  np.arange(8) / 8.0, np.full((n_modes, 8), 0.3))
+    same, part, kinks = pair_participation_from_basis(table, basis, n_modes, tolerance=0.0)
+    assert same is table                      # the stiffness table's cells: no cuts
+    return with_pairs(build_model(gs, modal=ms), table, part, kinks), part, kinks
+
+
+def participation_by_interp(table, basis, n_modes, phase):
+    """P (J, N) at phase straight from the basis: np.interp at each slot's clipped position."""
+    s = np.clip(table.position_at(phase), basis.s_grid[0], basis.s_grid[-1])
+    tot = basis.participation.sum(axis=2)
+    return np.stack([np.interp(s, basis.s_grid, tot[i]) for i in range(n_modes)], axis=-1)
+
+
+@pytest.mark.parametrize('rate', [50000.0, 4000.0])
+def test_participation_kinks_inside_cells_against_solve_ivp(gearset, rate):
+    # An FE-like participation, piecewise linear in the contact position with a kink at every
+    # basis node: each slot's position crosses nodes inside the 7 wide cells, so P has kinks
+    # inside cells, which the kernel integrates exactly per pair (full steps and pieces; at
+    # 4 kHz the fastest modes take the closed form of the kink integral). Against
+    # solve_pair_reference, cut at every kink; near the resonance with contact loss.
+    gs = gearset.with_model(stiffness_model='square_wave', backlash=20e-6, internal_rate=rate)
+    table = quadratic_table(gs)
+    n_modes = 4
+    basis = fe_like_basis(table, n_modes)
+    model, part, kinks = kinked_model(gs, table, n_modes, basis)
+    assert model.pairs.n_cells == 7 and kinks.n_kinks >= 12
+    assert np.unique(kinks.slot).size >= 2
+    # The kinks and cell values are the basis's P exactly (np.interp at the positions).
+    for ph in np.linspace(0.0, 1.0, 301, endpoint=False):
+        ok = np.isfinite(table.separation_at(ph))
+        np.testing.assert_allclose(pair_participation_at(model, ph)[ok],
+                                   participation_by_interp(table, basis, n_modes, ph)[ok],
+                                   rtol=0, atol=1e-13)
+    torque, speed = run_inputs(gs, 160, 5800.0, ripple=1.3, f_ripple=1500.0, rate=rate)
+    runs = {}
+    for name, m in (('kinks', model), ('cell lines', with_pairs(model, table, part))):
+        st = DynamicsState(m)
+        st.reset(torque=torque[0], phase=0.3)
+        runs[name] = advance(m, st, torque, speed)
+    ref_state = DynamicsState(model)
+    ref_state.reset(torque=torque[0], phase=0.3)
+    ref = solve_pair_reference(model, ref_state, torque, speed)
+    compare(runs['kinks'], ref, 2e-8 if rate > 1e4 else 1e-7)
+    # Without the kinks (each cell's line through its end values) the modes are visibly off:
+    # the test sees the kink terms.
+    peak = np.max(np.abs(ref['modal_q']))
+    assert np.max(np.abs(runs['cell lines'].modal_q - ref['modal_q'])) > 1e-3 * peak
+    assert np.any(runs['kinks'].contact == 0)
+
+
+def test_participation_kinks_on_cell_boundaries_and_piece_starts(gearset):
+    # Basis nodes exactly at the slots' positions on cell boundaries give no kink (the cell
+    # lines hold them); kinks exactly at the phase where a step starts (the kernel's own
+    # sample phases) are taken by the piece after them, never twice. Constant speed, 800 rpm:
+    # full steps (the fast path) crossing kinks, against solve_pair_reference.
+    gs = gearset.with_model(stiffness_model='square_wave', backlash=20e-6)
+    table = quadratic_table(gs)
+    n_modes = 3
+    on_bounds = table.position[1, :, 0][(table.position[1, :, 0] > 0.0)
+                                        & (table.position[1, :, 0] < table.path_of_contact)]
+    basis = fe_like_basis(table, n_modes, nodes=4, s_extra=on_bounds)
+    model, part, kinks = kinked_model(gs, table, n_modes, basis)
+    assert not np.any(np.isin(kinks.phase, table.phase))
+    torque = np.full(120, gs.rating.torque)
+    speed = np.full(120, 800.0 * math.pi / 30.0)
+    st = DynamicsState(model)
+    st.reset(torque=torque[0], phase=0.02)
+    probe = advance(model, st, torque, speed)
+    # Kinks at sample phases of slot 1 (inside cells): a node at the position there.
+    ph = probe.mesh_phase[[10, 47, 90]]
+    s_at = table.position_at(ph)[:, 1]
+    basis = fe_like_basis(table, n_modes, nodes=4, s_extra=np.concatenate([on_bounds, s_at]))
+    model, part, kinks = kinked_model(gs, table, n_modes, basis)
+    at_sample = kinks.slot == 1
+    assert np.count_nonzero(np.isclose(kinks.phase[at_sample][:, None], ph[None, :],
+                                       rtol=0, atol=1e-15)) == 3
+    # The kink phases equal the kernel's piece starts to the last bit: force them to.
+    kp = np.array(kinks.phase)
+    for p in ph:
+        kp[at_sample & np.isclose(kp, p, rtol=0, atol=1e-15)] = p
+    from gear_twin.model.dynamics import PairKinks
+    kinks = PairKinks(kinks.slot, kp, kinks.slope_change)
+    model = with_pairs(model, table, part, kinks)
+    st = DynamicsState(model)
+    st.reset(torque=torque[0], phase=0.02)
+    block = advance(model, st, torque, speed)
+    assert np.all(np.isin(ph, block.mesh_phase))
+    ref_state = DynamicsState(model)
+    ref_state.reset(torque=torque[0], phase=0.02)
+    compare(block, solve_pair_reference(model, ref_state, torque, speed), 2e-8)
+
+
+def test_pair_kinks_rejected_with_a_clear_error(gearset):
+    from gear_twin.model.dynamics import PairKinks
+
+    gs = gearset.with_model(stiffness_model='square_wave')
+    table = quadratic_table(gs)
+    base = build_model(gs, modal=modes(2))
+    part = synthetic_participation(table, 2)
+    good = {'slot': [1, 1], 'phase': [0.05, 0.2], 'slope_change': np.ones((2, 2))}
+    with_pairs(base, table, part, PairKinks(**good))
+    for change, match in (({'phase': [0.2, 0.05]}, 'out of order'),
+                          ({'phase': [0.05, 1.0]}, r'PairKinks.phase'),
+                          ({'slot': [1, -1]}, r'PairKinks.slot'),
+                          ({'slope_change': np.ones((2, 2)) * np.nan}, 'slope_change')):
+        with pytest.raises(ConfigError, match=match):
+            PairKinks(**{**good, **change})
+    for kinks, participation, match in (
+            (PairKinks(**{**good, 'phase': [0.05, table.phase[2]]}), part, 'cell boundary'),
+            (PairKinks(**{**good, 'slot': [1, 3]}), part, r'pair_kinks.slot'),
+            (PairKinks(**{**good, 'slope_change': np.ones((2, 3))}), part, '3 modes'),
+            (PairKinks(**good), None, 'without pair_participation')):
+        with pytest.raises(ConfigError, match=match):
+            with_pairs(base, table, participation, kinks)
+
+
+def test_linear_modal_set_nodes_inside_cells_are_kinks(gearset):
+    # Without a per-pair participation a 'linear' ModalSet drives every pair: its nodes inside
+    # the table's cells are kinks (pair_kinks), so the unrefined table gives the refined one's
+    # result (cells cut at the nodes: P linear in every cell), to the modal quadrature.
+    gs = gearset.with_model(stiffness_model='square_wave', backlash=20e-6,
+                            transmission_error=[1e-6, 0.3e-6])
+    geom = pair_geometry(gs)
+    ms = ModalSet(np.array([1631.48, 2500.0, 7000.0]), np.full(3, 0.02), np.arange(16) / 16.0,
+                  np.array([0.3 + 0.1 * np.cos(2 * np.pi * np.arange(16) / 16 + i)
+                            for i in range(3)]), interpolation='linear')
+    base = build_model(gs, modal=ms)
+    square = square_wave_pairs(geom, iso_mesh_stiffness(gs, geom))
+    coarse = with_pairs(base, square)
+    fine = with_pairs(base, square.refined(ms.phase))
+    from gear_twin.model.dynamics import pair_kinks
+    assert pair_kinks(coarse).n_kinks > 10 and pair_kinks(fine).n_kinks == 0
+    torque, speed = run_inputs(gs, 4000, 5800.0, ripple=0.3)
+    a = advance(coarse, DynamicsState(coarse), torque, speed)
+    b = advance(fine, DynamicsState(fine), torque, speed)
+    np.testing.assert_allclose(a.deflection, b.deflection, rtol=0,
+                               atol=1e-12 * np.max(np.abs(b.deflection)))
+    np.testing.assert_allclose(a.modal_q, b.modal_q, rtol=0,
+                               atol=2e-8 * np.max(np.abs(b.modal_q)))
+
+
+@pytest.mark.parametrize('h_dt', [1.0, 0.37])
+def test_kink_integral_against_quadrature(gearset, h_dt):
+    # The pair kernel's kink term kappa fbar int_{s_k}^h e^{lambda (h - s)} (s - s_k) F(s) ds
+    # (F the quartic through the piece's node forces) against scipy's quad, for modes in the
+    # Taylor range (|lambda| h Y <= 2) and beyond it (the closed form), two kinks in a piece.
+    from scipy.integrate import quad
+
+    from gear_twin.model.dynamics import LOBATTO
+    from gear_twin.model.pair_kernel import _modal_kinks
+
+    freqs = np.array([900.0, 6000.0, 30000.0])
+    ms = ModalSet(freqs, np.array([0.02, 0.05, 0.1]), np.arange(4) / 4.0, np.full((3, 4), 0.3))
+    gs = gearset.with_model(stiffness_model='square_wave')
+    model = with_pairs(build_model(gs, modal=ms), quadratic_table(gs))
+    t = model._tables
+    lam = t['lam_re'] + 1j * t['lam_im']
+    dt = model.dt
+    h = h_dt * dt
+    fbar, w0 = 700.0, 0.011
+    span = fbar * h
+    coef = np.array([3.0, -1.0, 2.5, 0.7, -1.9])                 # F(sigma), sigma = s / h
+    force = np.polyval(coef[::-1], LOBATTO)
+    fjn = np.zeros((2, 5))
+    fjn[1] = force                                              # pair 1
+    uk = w0 + span * np.array([0.1, 0.8])                       # two kinks inside the piece
+    kwt = np.array([[np.inf] * 3, [uk[0], uk[1], np.inf]])
+    kapt = np.zeros((2, 3, 3))
+    kapt[1, 0] = [1.0, -2.0, 0.5]
+    kapt[1, 1] = [-0.3, 0.8, 1.2]
+    er = np.zeros(3)                        # eta from zero: the increment is the kink terms
+    ei = np.zeros(3)
+    nd = t['tk2'].shape[0]
+    _modal_kinks(1, 0, w0, span, h, dt, fbar, fjn, kwt, kapt, t['G'], t['tk2'], t['R'],
+                 t['tk_n'], t['lam_re'], t['lam_im'], float(np.max(np.abs(lam))), np.empty(5),
+                 np.empty(nd), np.empty(6), er, ei)
+    # A full step: mode 3 beyond the Taylor range at the first kink (Y = 0.9); 0.37 dt: none.
+    assert (np.max(np.abs(lam)) * h * 0.9 > 2.0) == (h_dt == 1.0)
+    want = np.zeros(3, complex)
+    for k in range(2):
+        sk = (uk[k] - w0) / fbar
+        for i in range(3):
+            def f(s, part):
+                v = np.exp(lam[i] * (h - s)) * (s - sk) * np.polyval(coef[::-1], s / h)
+                return v.real if part == 0 else v.imag
+            val = quad(f, sk, h, args=(0,), epsabs=0, epsrel=1e-13)[0] \
+                + 1j * quad(f, sk, h, args=(1,), epsabs=0, epsrel=1e-13)[0]
+            want[i] += kapt[1, k, i] * fbar * val
+    np.testing.assert_allclose(er + 1j * ei, want, rtol=1e-12, atol=0)

@@ -184,6 +184,14 @@ def test_pair_model_ltca_fast_path_equals_advance(gearset, basis20, with_basis):
     ref, fast = twin_pair(gs, basis20 if with_basis else None)
     assert fast.model.pairs is not None
     assert (fast.model.pair_participation is not None) == with_basis
+    if with_basis:
+        # The basis's participation nodes are kinks inside the stiffness table's cells (the
+        # pair kernel integrates them), not cuts: the cells are the stiffness table's.
+        from gear_twin.model.tooth_contact import pair_table
+
+        stiff = pair_table(gs, fast.geom, basis=fast.basis)
+        np.testing.assert_array_equal(fast.model.pairs.phase, stiff.phase)
+        assert fast.model.pair_kinks.n_kinks > 0
     rt = gearset.rating.torque
     for n, rpm in ((150, 800.0), (1000, 6000.0), (50, 6000.0), (500, 3000.0)):
         t = rt * (1.0 + 0.5 * np.sin(np.arange(n) * 0.3))

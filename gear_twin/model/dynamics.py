@@ -62,8 +62,9 @@ import math
 from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import (_modal_piece_upward, HCAP_OMEGA, modal_taylor_update,
-                                         NT_MAX, pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
+from gear_twin.model.pair_kernel import (_modal_piece_upward, HCAP_OMEGA, KINK_BINS,
+                                         KINK_TAYLOR_LIMIT, modal_taylor_update, NT_MAX,
+                                         pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -75,7 +76,6 @@ NN = 5                        # number of nodes, a compile-time constant of the 
 GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
 TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
 LOW_LOAD_FRACTION = 0.01      # |F_s| below this fraction of the rated force: K reported as 1
-KINK_TAYLOR_LIMIT = 2.0       # |lambda| (h - s_k) up to this: Taylor series; above: closed form
 
 
 def _lagrange_phi_coefficients(nodes):
@@ -224,6 +224,62 @@ class ModalSet:
 
 
 @dataclass(frozen=True, eq=False)
+class PairKinks:
+    """
+    Slope changes of the per-pair modal participation inside table cells (SI, per unit phase).
+
+    With them the participation of pair slot j is piecewise linear in phase with kinks inside
+    a cell, not only at its ends (the FE basis is linear in the contact position s between its
+    nodes, and a slot's s crosses nodes inside the stiffness table's cells), so the table keeps
+    its cells. slot (K,) int: the pair slot; phase (K,) in (0, 1): where its participation
+    changes slope, strictly inside a cell of the table (a kink on a cell boundary needs no
+    entry); slope_change (K, N): the change of dP_i / dphi there (modal force per newton per
+    unit phase). Sorted by slot, then phase, no phase twice for a slot. In a cell [a, b) of
+    width w the participation of pair j at u = phi - a is the line through its start and end
+    values p_s, p_e (MeshModel.pair_participation) plus the hats of its kinks u_k in the cell:
+
+        P(u) = p_s + (p_e - p_s) u / w + sum_k kappa_k (max(0, u - u_k) - (w - u_k) u / w).
+    """
+
+    slot: np.ndarray                # (K,) int64
+    phase: np.ndarray               # (K,) in (0, 1)
+    slope_change: np.ndarray        # (K, N) per unit phase
+
+    def __post_init__(self):
+        slot = np.array(self.slot).reshape(-1)
+        ph = np.array(self.phase, dtype=float).reshape(-1)
+        kap = np.array(self.slope_change, dtype=float)
+        if slot.size and (not np.all(np.isfinite(slot.astype(float)))
+                          or np.any(slot != np.round(slot)) or np.any(slot < 0)):
+            raise ConfigError(f'PairKinks.slot = {slot[:6].tolist()}: must be integers >= 0'
+                              ' (pair slots of the table)')
+        slot = slot.astype(np.int64)
+        if ph.shape != slot.shape or not np.all(np.isfinite(ph)) or np.any(ph <= 0.0) \
+                or np.any(ph >= 1.0):
+            raise ConfigError(f'PairKinks.phase: shape {ph.shape}, must be finite in (0, 1),'
+                              f' one per slot entry ({slot.size})')
+        if kap.ndim != 2 or kap.shape[0] != slot.size or not np.all(np.isfinite(kap)):
+            raise ConfigError(f'PairKinks.slope_change: shape {kap.shape}, must be finite with'
+                              f' shape (kinks, modes) = ({slot.size}, N)')
+        if slot.size > 1:
+            order_ok = (np.diff(slot) > 0) | ((np.diff(slot) == 0) & (np.diff(ph) > 0.0))
+            if not np.all(order_ok):
+                k = int(np.argmin(order_ok))
+                raise ConfigError(f'PairKinks: entries {k} and {k + 1} (slot {slot[k]},'
+                                  f' {slot[k + 1]}; phase {ph[k]!r}, {ph[k + 1]!r}) out of'
+                                  ' order: sort by slot, then phase, and merge repeated'
+                                  ' phases (sum their slope changes)')
+        for name, arr in (('slot', slot), ('phase', ph), ('slope_change', kap)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def n_kinks(self):
+        """Return K, the number of kinks."""
+        return self.slot.size
+
+
+@dataclass(frozen=True, eq=False)
 class MeshModel:
     """The mesh model that `advance` integrates (SI units)."""
 
@@ -240,6 +296,7 @@ class MeshModel:
     rated_force: float = 1.0            # rated static mesh force T1n / r_b1 (N)
     pairs: PairTable = None             # pair model F = sum k_j max(0, delta - r_j); None: k_m
     pair_participation: np.ndarray = None   # (J, P, 2, N) modal force per N of pair j's force
+    pair_kinks: PairKinks = None    # slope changes of pair_participation inside cells; None: none
 
     def __post_init__(self):
         def check(name, value, low, high=math.inf, low_open=True):
@@ -327,20 +384,21 @@ def build_model(gearset, basis=None, modal=None, geom=None):
         modal = modal.truncated(opts.n_modes)
     if modal is not None and modal.n_modes == 0:
         modal = None
-    pairs = participation = None
+    pairs = participation = kinks = None
     if opts.stiffness_model == 'ltca':
         from gear_twin.model.tooth_contact import pair_table
 
         pairs = pair_table(gearset, geom, iso, basis)
         if modal is not None and basis is not None:
-            pairs, participation = pair_participation_from_basis(pairs, basis, modal.n_modes)
+            pairs, participation, kinks = pair_participation_from_basis(pairs, basis,
+                                                                        modal.n_modes)
     return MeshModel(reduced_mass_pinion=float(m1), reduced_mass_wheel=float(m2),
                      stiffness=curve, mesh_damping=c,
                      base_radius_pinion=geom.pinion.base_radius,
                      pinion_teeth=gearset.pinion.teeth, internal_rate=opts.internal_rate,
                      backlash=opts.backlash, transmission_error=ste, modal=modal,
                      rated_force=gearset.rating.torque / geom.pinion.base_radius,
-                     pairs=pairs, pair_participation=participation)
+                     pairs=pairs, pair_participation=participation, pair_kinks=kinks)
 
 
 def _simplified_nodes(x, y, tolerance):
@@ -359,37 +417,51 @@ def _simplified_nodes(x, y, tolerance):
 
 def pair_participation_from_basis(table, basis, n_modes, tolerance=1e-4):
     """
-    Return (table, participation (J, P, 2, N)): each pair's modal force per newton on it.
+    Return (table, participation (J, P, 2, N), kinks): each pair's modal force per newton.
 
     Mode i of a unit normal force on pair j at its contact position s_j (the basis's
     participation of pinion and wheel tooth, summed, at s_j clipped to the basis's s range:
     the approach and recess zones take the end values). The basis is linear in s between its
-    nodes; the nodes that linear interpolation needs (within tolerance x max|P_i|) become cell
-    boundaries of the table (refined where a slot's position crosses one), so the
-    participation is exactly linear in phase inside every cell.
+    nodes; of those, the nodes that linear interpolation needs (within tolerance x max|P_i|)
+    are kept, and P is the piecewise-linear function through them (constant beyond the ends).
+    participation holds its values at each cell's start and end; where a slot's position
+    (linear in phase inside a cell) crosses a kept node inside a cell, P changes slope there:
+    a PairKinks entry (phase, slope change per unit phase), which the pair kernel integrates
+    exactly. The table is returned unchanged (its cells are the stiffness table's: the kinks
+    cost no extra pieces). Kinks are listed only in cells where the slot can touch.
     """
     s_grid = np.asarray(basis.s_grid, dtype=float)
     tot = np.asarray(basis.participation, dtype=float).sum(axis=2)[:n_modes]      # (N, S)
     keep = _simplified_nodes(s_grid, tot, tolerance)
     s_keep = s_grid[keep]
-    cut = []
-    pos = table.position
-    start, width = table.phase, table.cell_end - table.phase
+    vals = tot[:, keep]                                                # (N, S')
+    sc = np.clip(table.position, s_grid[0], s_grid[-1])                # (J, P, 2)
+    part = np.stack([np.interp(sc, s_keep, vals[i]) for i in range(vals.shape[0])], axis=-1)
+    # Slope change of P(s) at every kept node (dP/ds = 0 beyond the ends: np.interp holds them).
+    slope = np.diff(vals, axis=1) / np.diff(s_keep)[None, :]
+    zero = np.zeros((vals.shape[0], 1))
+    change = np.diff(np.concatenate([zero, slope, zero], axis=1), axis=1)      # (N, S')
+    able = np.any(np.isfinite(table.separation[..., 0]), axis=0)               # (J, P)
+    start, end = table.phase, table.cell_end
+    slots, phases, kappas = [], [], []
     for j in range(table.n_slots):
-        s0, s1 = pos[j, :, 0], pos[j, :, 1]
-        for sk in s_keep[1:-1]:
-            inside = (np.minimum(s0, s1) < sk) & (sk < np.maximum(s0, s1))
-            w = (sk - s0[inside]) / (s1[inside] - s0[inside])
-            cut.append(start[inside] + w * width[inside])
-    cut = np.concatenate(cut) if cut else np.zeros(0)
-    # Not closer than 1e-9 of phase to an existing boundary (no sliver cells).
-    near = np.min(np.abs(cut[:, None] - np.concatenate([table.phase, [1.0]])[None, :]),
-                  axis=1) if cut.size else np.zeros(0)
-    fine = table.refined(cut[near > 1e-9])
-    sc = np.clip(fine.position, s_grid[0], s_grid[-1])                 # (J, P, 2)
-    part = np.stack([np.interp(sc, s_keep, tot[i, keep]) for i in range(tot.shape[0])],
-                    axis=-1)
-    return fine, part
+        found = {}
+        for c in np.flatnonzero(able[j]):
+            s0, s1 = table.position[j, c]
+            width = end[c] - start[c]
+            for k in np.flatnonzero((min(s0, s1) < s_keep) & (s_keep < max(s0, s1))):
+                ph = start[c] + (s_keep[k] - s0) / (s1 - s0) * width
+                if start[c] < ph < end[c]:
+                    # d/dphi = d/ds |ds/dphi|: the side past the node is the far side of s_k.
+                    kap = change[:, k] * abs(s1 - s0) / width
+                    found[ph] = found[ph] + kap if ph in found else kap
+        for ph in sorted(found):
+            slots.append(j)
+            phases.append(ph)
+            kappas.append(found[ph])
+    kinks = PairKinks(slot=np.array(slots, dtype=np.int64), phase=np.array(phases),
+                      slope_change=np.array(kappas).reshape(len(slots), vals.shape[0]))
+    return table, part, kinks
 
 
 # ---------------------------------------------------------------------------------------------
@@ -681,7 +753,11 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
             np.empty((nn, nm)), np.empty((nn, nm)), np.empty((nn + 1, nm)),
             np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm),
             t['tq_re'], t['tq_im'], t['tq_n'], np.zeros((nj + 1, nn)), np.zeros((nj, 2, nn)),
-            np.zeros((2, nn)), np.zeros((nj, 2), dtype=np.int8)]
+            np.zeros((2, nn)), np.zeros((nj, 2), dtype=np.int8),
+            # participation segments and kinks (_pair_segments), the kink integral's tables
+            t['segst'], t['kwt'], t['kapt'], t['G'], t['tk2'], t['R'], t['tk_n'],
+            np.zeros(nj, dtype=np.int64), np.empty(nn), np.empty(t['tk2'].shape[0]),
+            np.empty(2 * nm)]
     assert args[PAIR_TORQUE_ARG] is torque and args[PAIR_SPEED_ARG] is speed
     return args
 
@@ -810,6 +886,24 @@ def _check_pairs(model):
         if model.modal is None or pp.shape != shape or not np.all(np.isfinite(pp)):
             raise ConfigError(f'MeshModel.pair_participation: shape {pp.shape}, must be finite'
                               f' (slots, cells, 2, modes) = {shape} with a ModalSet')
+    kinks = model.pair_kinks
+    if kinks is not None:
+        if not isinstance(kinks, PairKinks):
+            raise ConfigError('MeshModel.pair_kinks: must be a PairKinks or None')
+        if pp is None:
+            raise ConfigError('MeshModel.pair_kinks: given without pair_participation (the'
+                              ' kinks correct its per-cell lines); give both or neither')
+        if kinks.slope_change.shape[1] != model.n_modes:
+            raise ConfigError(f'MeshModel.pair_kinks.slope_change: {kinks.slope_change.shape[1]}'
+                              f" modes, must equal the model's {model.n_modes}")
+        if kinks.n_kinks and kinks.slot.max() >= table.n_slots:
+            raise ConfigError(f'MeshModel.pair_kinks.slot: max {kinks.slot.max()}, allowed'
+                              f" range [0, {table.n_slots - 1}] (the table's slots)")
+        on = np.isin(kinks.phase, table.phase)
+        if np.any(on):
+            raise ConfigError(f'MeshModel.pair_kinks.phase = {kinks.phase[on][0]!r}: on a cell'
+                              ' boundary of the table; a kink there needs no entry (each'
+                              " cell's participation runs through its start and end values)")
 
 
 def _build_pair_tables(model):
@@ -825,13 +919,8 @@ def _build_pair_tables(model):
     k_max = float(np.max(np.sum(np.where(ok, table.stiffness.max(axis=-1), 0.0), axis=1)))
     m, c_d = model.equivalent_mass, model.mesh_damping
     omega_max = math.sqrt(k_max / m + (0.5 * c_d / m) ** 2)
-    nj, n_p, nm = table.n_slots, table.n_cells, model.n_modes
-    p0 = np.zeros((nj, n_p, nm))
-    ps = np.zeros((nj, n_p, nm))
-    if nm:
-        pp = _pair_participation_table(model)
-        p0 = pp[:, :, 0, :]
-        ps = (pp[:, :, 1, :] - p0) / width[None, :, None]
+    nm = model.n_modes
+    segs = _pair_segments(model, width)
     # Taylor coefficients of phi_5(lambda h) in h / dt (pieces shorter than a step):
     # tq[q] = (lambda dt)^q / (q + 5)!, as many as the kernel's term count can ask for.
     lam = model._tables['lam_re'] + 1j * model._tables['lam_im']
@@ -849,11 +938,104 @@ def _build_pair_tables(model):
             bound *= zstep * (b + 1) / (LOBATTO.size + n_terms)
             n_terms += 1
         tq_n[b] = n_terms
+    # Terms of the kink integral's series (dynamics' T rows) by bins of |lambda|_max h Y up
+    # to zcap = min(|lambda|_max dt, KINK_TAYLOR_LIMIT), for the upper end of each bin: the
+    # criterion of _build_tables' T (the next term below 1e-17 e^z).
+    n_rows = model._tables['T_re'].shape[0]
+    zcap = min((float(np.max(np.abs(lam))) if nm else 0.0) * model.dt, KINK_TAYLOR_LIMIT)
+    tk_n = np.empty(KINK_BINS, dtype=np.int64)
+    for b in range(KINK_BINS):
+        z = zcap * (b + 1) / KINK_BINS
+        n_t, term = 1, 1.0
+        while term / ((n_t + 1.0) * (n_t + 2.0)) > 1e-17 * math.exp(z) and n_t < n_rows - 1:
+            term *= z / n_t
+            n_t += 1
+        tk_n[b] = min(n_t + 1, n_rows)
+    tk2 = np.empty((n_rows, 2 * nm))
+    tk2[:, 0::2] = model._tables['T_re']
+    tk2[:, 1::2] = model._tables['T_im']
     c = np.ascontiguousarray
     return {'cph': c(cph), 'k0t': c(k0), 'kst': c(k1), 'kqt': c(k2), 'r0t': c(r0),
             'rst': c(slope), 'rqt': c(curv), 'hcap': HCAP_OMEGA / omega_max,
-            'okt': c(ok), 'p0t': c(p0), 'pst': c(ps), 'tq_re': c(tq.real), 'tq_im': c(tq.imag),
-            'tq_n': tq_n}
+            'okt': c(ok), 'tq_re': c(tq.real), 'tq_im': c(tq.imag), 'tq_n': tq_n, 'tk_n': tk_n,
+            'tk2': c(tk2),
+            **{k: c(v) for k, v in segs.items()}}
+
+
+def _pair_segments(model, width):
+    """
+    Kernel form of the per-pair participation: one line per segment between kinks.
+
+    Slot j's cell c holds the segments segst[j, c] .. segst[j, c + 1] - 1; segment g's line
+    is p0t[j, g] + pst[j, g] u (u the phase since the cell start), valid up to kwt[j, g]
+    (inf: the cell end), where the slope changes by kapt[j, g] (the kink the kernel adds
+    exactly when a piece crosses it). Without kinks: one segment per cell.
+    """
+    table = model.pairs
+    nj, n_p, nm = table.n_slots, table.n_cells, model.n_modes
+    per = [[[] for _ in range(n_p)] for _ in range(nj)]
+    kinks = pair_kinks(model) if nm else None
+    if kinks is not None:
+        cell = np.searchsorted(table.phase, kinks.phase, side='right') - 1
+        for k in range(kinks.n_kinks):
+            per[kinks.slot[k]][cell[k]].append((kinks.phase[k] - table.phase[cell[k]],
+                                                kinks.slope_change[k]))
+    n_seg = n_p + max([sum(len(c) for c in row) for row in per] + [0])
+    p0 = np.zeros((nj, n_seg, nm))
+    ps = np.zeros((nj, n_seg, nm))
+    kap = np.zeros((nj, n_seg, nm))
+    kw = np.full((nj, n_seg), np.inf)
+    segst = np.zeros((nj, n_p + 1), dtype=np.int64)
+    pp = _pair_participation_table(model) if nm else np.zeros((nj, n_p, 2, 0))
+    for j in range(nj):
+        g = 0
+        for c in range(n_p):
+            segst[j, c] = g
+            w = width[c]
+            a = pp[j, c, 0]
+            sl = (pp[j, c, 1] - a) / w
+            for u, kp in per[j][c]:
+                sl = sl - kp * ((w - u) / w)
+            for u, kp in per[j][c]:
+                p0[j, g], ps[j, g], kw[j, g], kap[j, g] = a, sl, u, kp
+                g += 1
+                a = a - kp * u
+                sl = sl + kp
+            p0[j, g], ps[j, g] = a, sl
+            g += 1
+        segst[j, n_p] = g
+    return {'p0t': p0, 'pst': ps, 'kwt': kw, 'kapt': kap, 'segst': segst}
+
+
+def pair_kinks(model):
+    """
+    Return the PairKinks of a pair model's participation (None: linear in every cell).
+
+    The model's own (pair_participation with pair_kinks), or, without a per-pair
+    participation, those of a 'linear' ModalSet: its nodes inside the table's cells, for every
+    slot that can touch there (its P(phase) is then integrated exactly, as by the
+    single-stiffness kernel). A 'spline' ModalSet is taken linear in each cell.
+    """
+    table, ms = model.pairs, model.modal
+    if model.pair_participation is not None:
+        return model.pair_kinks
+    if ms is None or ms.interpolation != 'linear' or ms.phase.size < 2:
+        return None
+    knots = np.concatenate([ms.phase, [ms.phase[0] + 1.0]])
+    y = np.concatenate([ms.participation, ms.participation[:, :1]], axis=1)
+    slope = np.diff(y, axis=1) / np.diff(knots)[None, :]                  # (N, P_m)
+    change = slope - np.roll(slope, 1, axis=1)                             # at node m
+    inside = ~np.isin(ms.phase, table.phase)
+    cell = np.searchsorted(table.phase, ms.phase, side='right') - 1
+    able = np.any(np.isfinite(table.separation[..., 0]), axis=0)           # (J, P)
+    slots, phases, kappas = [], [], []
+    for j in range(table.n_slots):
+        for m in np.flatnonzero(inside & able[j, cell]):
+            slots.append(j)
+            phases.append(ms.phase[m])
+            kappas.append(change[:, m])
+    return PairKinks(slot=np.array(slots, dtype=np.int64), phase=np.array(phases),
+                     slope_change=np.array(kappas).reshape(len(slots), ms.n_modes))
 
 
 def _pair_participation_table(model):
@@ -867,29 +1049,47 @@ def _pair_participation_table(model):
 
 
 def pair_participation_at(model, phase):
-    """Return the modal participation (J, N) of each pair slot at mesh phase (linear in a cell)."""
+    """
+    Return the modal participation (J, N) of each pair slot at mesh phase.
+
+    The line through the cell's start and end values plus the hats of the kinks inside it
+    (PairKinks: piecewise linear in phase).
+    """
     table = model.pairs
     pp = _pair_participation_table(model)
     frac = float(np.mod(phase, 1.0))
     cell = int(np.searchsorted(table.phase, frac, side='right') - 1)
-    w = (frac - table.phase[cell]) / (table.cell_end[cell] - table.phase[cell])
-    return pp[:, cell, 0] + (pp[:, cell, 1] - pp[:, cell, 0]) * w
+    width = table.cell_end[cell] - table.phase[cell]
+    u = frac - table.phase[cell]
+    p = pp[:, cell, 0] + (pp[:, cell, 1] - pp[:, cell, 0]) * (u / width)
+    kinks = pair_kinks(model)
+    if kinks is not None:
+        sel = np.flatnonzero((kinks.phase > table.phase[cell])
+                             & (kinks.phase < table.cell_end[cell]))
+        for k in sel:
+            uk = kinks.phase[k] - table.phase[cell]
+            p[kinks.slot[k]] += kinks.slope_change[k] * (max(0.0, u - uk)
+                                                         - (width - uk) * u / width)
+    return p
 
 
-def with_pairs(model, table, participation=None):
+def with_pairs(model, table, participation=None, kinks=None):
     """
     Return the MeshModel integrating the PairTable `table` (same masses, damping, modes).
 
     The stiffness curve becomes the table's total (every pair that can touch, cycle 0) for the
     mean stiffness and natural frequency; the dynamics use the pairs. participation: (J, P, 2, N)
-    modal force of mode i per newton on pair j at each cell's start and end; None: the model's
-    ModalSet P(phase) for every pair (the modal force is then P(phase) times the mesh force).
+    modal force of mode i per newton on pair j at each cell's start and end, kinks (PairKinks or
+    None) its slope changes inside cells; None: the model's ModalSet P(phase) for every pair
+    (the modal force is then P(phase) times the mesh force; a 'linear' set exactly, with its
+    nodes inside cells as kinks, see pair_kinks).
     """
     from dataclasses import replace
 
     total = table.total_stiffness()[0]
     curve = StiffnessCurve(phase=table.phase, stiffness=np.maximum(total, 1e-300), kind='step')
-    return replace(model, stiffness=curve, pairs=table, pair_participation=participation)
+    return replace(model, stiffness=curve, pairs=table, pair_participation=participation,
+                   pair_kinks=kinks)
 
 
 def _split_complex(tables):

@@ -50,6 +50,7 @@ Cost of a piece (what a table-cell crossing or an event adds; bench/dynamics.py)
   and piece); full steps take precomputed weights.
 """
 
+import cmath
 import math
 
 import numba
@@ -66,6 +67,8 @@ TQ_BINS = 64                  # bins of h / dt for the Taylor term count of a pi
 NT_MAX = 40                   # Taylor terms of a piece's mesh series (the kernel's cap)
 SERIES_TOL = 1e-18            # a series ends when two terms in a row are below this x the largest
 HCAP_OMEGA = 1.0              # pieces no longer than this / omega_max (s): fast convergence
+KINK_TAYLOR_LIMIT = 2.0       # |lambda| (h - s_k) up to this: Taylor series; above: closed form
+KINK_BINS = 64                # bins of |lambda|_max (h - s_k) for the kink series' term count
 RECIP2 = np.array([1.0 / ((n + 2) * (n + 1)) for n in range(NT_MAX)])   # a kernel constant
 
 # error_model='numpy': no zero-divisor branches (they keep loops scalar; see dynamics.py).
@@ -520,18 +523,131 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, ta, nt, hser, ste_a, 
 
 
 @_jit
+def _kink_closed(h, yy, lim, lam_re, lam_im, gco, acc):
+    """Kink integral of the modes with |lambda| > lim (h Y |lambda| > the Taylor range)."""
+    h2 = h * h
+    for i in range(lam_re.size):
+        if math.hypot(lam_re[i], lam_im[i]) > lim:
+            zc = complex(lam_re[i] * h, lam_im[i] * h)
+            ez = cmath.exp(zc * yy)
+            em = (ez - 1.0) / zc
+            ym = 1.0
+            tot = 0.0j
+            for b in range(NN):
+                ym *= yy
+                en = (ym * ez - (b + 1.0) * em) / zc
+                tot += gco[b] * (yy * em - en)
+                em = en
+            acc[2 * i] = tot.real * h2
+            acc[2 * i + 1] = tot.imag * h2
+
+
+@_jit
+def _modal_kinks(j, g, w0, span, h, dt, fbar, fjn, kwt, kapt, gmat, tk2, rcoef, tk_n, lam_re,
+                 lam_im, lam_abs_max, gco, wd, acc, er, ei):
+    """
+    Add the participation kinks of pair j crossed inside the piece (segment g on) to eta.
+
+    As dynamics.py does for a 'linear' ModalSet, per pair: the piece took the line of the
+    segment at its start; at a kink at offset s_k (phase u_k = w0 + fbar s_k) the slope in
+    time changes by kappa fbar, which adds kappa fbar int_{s_k}^h e^{lambda (h - s)}
+    (s - s_k) F_j(s) ds with F_j the node interpolant of the pair's force. With y = 1 - s / h,
+    Y = 1 - s_k / h and F_j(1 - y) = sum_b g_b y^b: h^2 sum_d (lambda h)^d / d! w_d,
+    w_d = sum_b g_b Y^(d+b+2) / ((d+b+1) (d+b+2)), summed with (lambda dt)^d / d! (tk2: real
+    and imaginary parts interleaved, one loop of 2 N) and (h / dt)^d folded into w_d, as many
+    terms as |lambda|_max h Y needs (tk_n, by bins of it up to min(|lambda|_max dt,
+    KINK_TAYLOR_LIMIT)); modes with |lambda| h Y > KINK_TAYLOR_LIMIT by the exact upward
+    recurrence E_m = int_0^Y e^{z y} y^m dy = (Y^m e^{zY} - m E_(m-1)) / z (_kink_closed).
+    Out of line: a piece crosses a kink rarely (~150 ns a kink at 20 modes).
+    """
+    nn = NN
+    nm = lam_re.size
+    n2 = 2 * nm
+    nd = tk2.shape[0]
+    nbin = tk_n.size
+    zcap = min(lam_abs_max * dt, KINK_TAYLOR_LIMIT)
+    for b in range(nn):
+        a_ = 0.0
+        for jn in range(nn):
+            a_ += gmat[b, jn] * fjn[j, nn - 1 - jn]
+        gco[b] = a_
+    ratio = h / dt
+    w_end = w0 + span
+    while kwt[j, g] < w_end:
+        yy = (w_end - kwt[j, g]) / span           # in (0, 1]
+        n_d = nd
+        if zcap > 0.0:
+            n_d = tk_n[min(int(min(lam_abs_max * h * yy, zcap) / zcap * nbin), nbin - 1)]
+        # w_d (h / dt)^d h^2 = q_d sum_b g_b Y^b / ((d+b+1) (d+b+2)), q_d = h^2 Y^2 (Y h / dt)^d
+        # (q_d in two interleaved chains: the powers are the critical path).
+        gy0 = gco[0]
+        gy1 = gco[1] * yy
+        gy2 = gco[2] * yy * yy
+        gy3 = gco[3] * (yy * yy * yy)
+        gy4 = gco[4] * (yy * yy) * (yy * yy)
+        xq = ratio * yy
+        xq2 = xq * xq
+        qa = h * h * yy * yy
+        qb = qa * xq
+        d = 0
+        while d + 1 < n_d:
+            wd[d] = qa * (gy0 * rcoef[d] + gy1 * rcoef[d + 1] + gy2 * rcoef[d + 2]
+                          + gy3 * rcoef[d + 3] + gy4 * rcoef[d + 4])
+            wd[d + 1] = qb * (gy0 * rcoef[d + 1] + gy1 * rcoef[d + 2] + gy2 * rcoef[d + 3]
+                              + gy3 * rcoef[d + 4] + gy4 * rcoef[d + 5])
+            qa *= xq2
+            qb *= xq2
+            d += 2
+        if d < n_d:
+            wd[d] = qa * (gy0 * rcoef[d] + gy1 * rcoef[d + 1] + gy2 * rcoef[d + 2]
+                          + gy3 * rcoef[d + 3] + gy4 * rcoef[d + 4])
+        for i in range(n2):
+            acc[i] = 0.0
+        d = 0
+        while d + 1 < n_d:
+            # Two terms a pass over the modes.
+            w_a = wd[d]
+            w_b = wd[d + 1]
+            ta = tk2[d]
+            tb = tk2[d + 1]
+            for i in range(n2):
+                acc[i] += ta[i] * w_a + tb[i] * w_b
+            d += 2
+        if d < n_d:
+            w_a = wd[d]
+            ta = tk2[d]
+            for i in range(n2):
+                acc[i] += ta[i] * w_a
+        lim = KINK_TAYLOR_LIMIT / (h * yy)
+        if lam_abs_max > lim:
+            _kink_closed(h, yy, lim, lam_re, lam_im, gco, acc)
+        kap = kapt[j, g]
+        for i in range(nm):
+            kp = kap[i] * fbar
+            er[i] += kp * acc[2 * i]
+            ei[i] += kp * acc[2 * i + 1]
+        g += 1
+
+
+@_jit
 def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt, r0t, rst, rqt,
                 okt, ste_a, ste_psi, lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes,
                 cmat, ifact, st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
                 xs, vs, svals, ra, rb, rc, ka, kb, kq, kp, rp, ta, es, uu, bm, pr, pi, zr, zi,
-                tq_re, tq_im, tq_n, fjn, abm, gscan, gcand):
+                tq_re, tq_im, tq_n, fjn, abm, gscan, gcand, segst, kwt, kapt, gmat, tk2, rcoef,
+                tk_n, gseg, gco, wd, kacc):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
     cph (P + 1,) cell starts + 1.0; k0t, kst, kqt and r0t, rst, rqt (C, J, P): stiffness and
     separation as k0 + k1 u + k2 u^2 in the phase u since the cell start; okt (C, J, P) 1 where
-    the pair can touch; p0t, pst (J, P, N): participation at the cell start and its slope per
-    unit phase; hcap: the longest piece (s) the series takes (HCAP_OMEGA / omega_max). st:
+    the pair can touch; p0t, pst (J, G, N): the participation's line p0 + ps u of each segment
+    (u the phase since the cell start), segst (J, P + 1) each cell's first segment, kwt (J, G)
+    where a segment ends at a kink (inf: the cell end) and kapt (J, G, N) its slope change per
+    unit phase (dynamics._pair_segments); gmat, tk2 (lambda dt)^d / d! (re, im interleaved),
+    rcoef, tk_n: the kink integral's tables (dynamics._build_tables' G, T, R; term counts);
+    hcap: the longest piece (s) the
+    series takes (HCAP_OMEGA / omega_max). st:
     time, phase, x, x', last torque, last speed, contact flag, mesh cycle; act (J,) int8 pair
     states (1 drive, 0 open, -1 back flank). out (8, n): t, phase, mesh frequency, x, x',
     force, contact stiffness, mesh cycle; pair_out (n, J) pair forces (N).
@@ -786,9 +902,14 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                             else:
                                 fjn[j, jn] = kj * (dj + backlash + rj + damp_share)
                 # Touching pairs of a full step: up to two take the one-loop update below.
+                # Each touching pair's participation segment at the piece start (its cell's
+                # first, past the kinks at or before w0): its line holds over the piece, the
+                # kinks crossed inside it are added exactly after the update.
                 ja = -1
                 jb = -1
                 n_touch = 0
+                n_kink = 0
+                span = fbar * h
                 for j in range(nj):
                     if act[j] != 0:
                         n_touch += 1
@@ -796,6 +917,12 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                             ja = j
                         else:
                             jb = j
+                        g = segst[j, lev]
+                        while kwt[j, g] <= w0:
+                            g += 1
+                        gseg[j] = g
+                        if kwt[j, g] < w0 + span:
+                            n_kink += 1
                 if full and n_touch <= 2:
                     # eta <- e^{lambda dt} eta + sum_n W_n u_n in one loop over the modes, with
                     # u_n = sum_j F_jn (p0_j + ps_j w_n) of the (at most two) touching pairs
@@ -829,10 +956,10 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                     gb2 = fb2 * w2_
                     gb3 = fb3 * w3_
                     gb4 = fb4 * w4_
-                    pa0 = p0t[ja, lev]
-                    psa = pst[ja, lev]
-                    pb0 = p0t[jb, lev]
-                    psb = pst[jb, lev]
+                    pa0 = p0t[ja, gseg[ja]]
+                    psa = pst[ja, gseg[ja]]
+                    pb0 = p0t[jb, gseg[jb]]
+                    psb = pst[jb, gseg[jb]]
                     for i in range(nm):
                         qa = pa0[i]
                         sa = psa[i]
@@ -861,8 +988,8 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                             if act[j] == 0:
                                 continue
                             fj = fjn[j, jn]
-                            p0 = p0t[j, lev]
-                            ps = pst[j, lev]
+                            p0 = p0t[j, gseg[j]]
+                            ps = pst[j, gseg[j]]
                             for i in range(nm):
                                 uj[i] += fj * (p0[i] + ps[i] * wph)
                     for i in range(nm):
@@ -897,8 +1024,8 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                                 continue
                             a_ = abm[j, 0, mm]
                             b_ = abm[j, 1, mm]
-                            p0 = p0t[j, lev]
-                            ps = pst[j, lev]
+                            p0 = p0t[j, gseg[j]]
+                            ps = pst[j, gseg[j]]
                             for i in range(nm):
                                 bmm[i] += p0[i] * a_ + ps[i] * b_
                     for i in range(nm):
@@ -926,6 +1053,12 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
                         modal_taylor_update(prn, pin, zr, zi, bm, ifact, er, ei)
                     else:
                         _modal_piece_upward(zr, zi, pr, pi, ifact, bm, er, ei)
+                if n_kink > 0:
+                    for j in range(nj):
+                        if act[j] != 0 and kwt[j, gseg[j]] < w0 + span:
+                            _modal_kinks(j, gseg[j], w0, span, h, dt, fbar, fjn, kwt, kapt,
+                                         gmat, tk2, rcoef, tk_n, lam_re, lam_im, lam_abs_max,
+                                         gco, wd, kacc, er, ei)
             x = xs[nn - 1]
             v = vs[nn - 1]
             if slot >= 0:

@@ -220,7 +220,9 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     Lagrange interpolation through the cell's start, middle and end values: a different form
     from the kernel's Taylor coefficients; no touching-set bookkeeping),
     the damping c x' while any pair touches, and the body modes forced by each pair's force at
-    its participation. Segments end at the samples and the table's cell boundaries; every
+    its participation (piecewise linear in phase: evaluated at the ends of each segment from
+    the cell's start and end values and the PairKinks' hats, linear in between). Segments end
+    at the samples, the table's cell boundaries and the participation's kinks; every
     pair's gap on either flank is a terminal event (the force has a kink there, the damping a
     step). Same inputs and holds as `advance`. Returns dict of arrays: t, deflection,
     deflection_rate, force_dynamic, contact, pair_force (n, J), modal_q (n, N), n_rhs.
@@ -228,7 +230,7 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     """
     from scipy.integrate import solve_ivp
 
-    from gear_twin.model.dynamics import _pair_participation_table
+    from gear_twin.model.dynamics import _pair_participation_table, pair_kinks
 
     table = model.pairs
     torque, n, dt, t0, tk, force, freq, phase_k = _input_grid(model, state, torque, speed)
@@ -242,6 +244,20 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
         omega = 2.0 * np.pi * model.modal.frequencies_hz
         zeta = model.modal.damping_ratio
         pp = _pair_participation_table(model)
+        kinks = pair_kinks(model)
+    kink_phase = np.zeros(0) if not nm or kinks is None else np.unique(kinks.phase)
+
+    def participation(cell, u):
+        """P (J, N) of every slot at phase u past the start of `cell`: line + kink hats."""
+        width = cell_end[cell] - table.phase[cell]
+        p = pp[:, cell, 0] + (pp[:, cell, 1] - pp[:, cell, 0]) * (u / width)
+        if kinks is not None:
+            for k in np.flatnonzero((kinks.phase > table.phase[cell])
+                                    & (kinks.phase < cell_end[cell])):
+                uk = kinks.phase[k] - table.phase[cell]
+                p[kinks.slot[k]] += kinks.slope_change[k] * (max(u - uk, 0.0)
+                                                             - (width - uk) * u / width)
+        return p
 
     def step_of(t):
         return min(max(int((t - t0) / dt), 0), n - 1)
@@ -284,7 +300,11 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
         flag = 1 if max(fd) > 0.0 else (-1 if max(fb) > 0.0 else 0)
         return fj, w, flag
 
-    def rhs_factory(cell, const):
+    def rhs_factory(cell, const, seg):
+        # seg: (phase at the segment start and end, P (J, N) there): the segments end at the
+        # kinks too, so P is linear in phase inside one.
+        ph_a, ph_b, p_a, p_b = seg
+
         def rhs(t, y):
             j = step_of(t)
             f_n = force[j] + (force[j + 1] - force[j]) * ((t - tk[j]) / dt)
@@ -294,7 +314,8 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
             dy[1] = (f_n - np.sum(fj)) / m
             if nm:
                 q, qd = y[2:2 + nm], y[2 + nm:]
-                p = pp[:, cell, 0] + (pp[:, cell, 1] - pp[:, cell, 0]) * w      # (J, N)
+                lin = (phase_at(t) - ph_a) / (ph_b - ph_a) if ph_b > ph_a else 0.0
+                p = p_a + (p_b - p_a) * lin                                      # (J, N)
                 dy[2:2 + nm] = qd
                 dy[2 + nm:] = fj @ p - 2.0 * zeta * omega * qd - omega ** 2 * q
             return dy
@@ -316,9 +337,10 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
                 evs.append(ev)
         return evs
 
-    # Segment edges: samples and the table's cell boundaries (from the unwrapped phase).
+    # Segment edges: samples, the table's cell boundaries and the participation's kinks (from
+    # the unwrapped phase).
     cycles = np.arange(np.floor(phase_k[0]), np.ceil(phase_k[-1]) + 1.0)
-    marks = (cycles[:, None] + table.phase[None, :]).ravel()
+    marks = (cycles[:, None] + np.concatenate([table.phase, kink_phase])[None, :]).ravel()
     marks = np.sort(marks[(marks > phase_k[0]) & (marks < phase_k[-1])])
     t_marks = np.interp(marks, phase_k, tk) if np.all(np.diff(phase_k) > 0) else np.zeros(0)
     edges = np.unique(np.concatenate([tk, t_marks]))
@@ -338,7 +360,13 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
         cyc = int(np.floor(ph_mid)) + cycle0
         cell = int(np.searchsorted(table.phase, ph_mid - np.floor(ph_mid), side='right') - 1)
         const = cell_constants(cell, cyc)
-        rhs, evs = rhs_factory(cell, const), events_factory(const)
+        seg = None
+        if nm:
+            ph_a, ph_b = phase_at(ta), phase_at(tb)
+            base = np.floor(ph_mid) + table.phase[cell]
+            seg = (ph_a, ph_b, participation(cell, ph_a - base),
+                   participation(cell, ph_b - base))
+        rhs, evs = rhs_factory(cell, const, seg), events_factory(const)
         while ta < tb:
             sol = solve_ivp(rhs, (ta, tb), y, method=method, rtol=rtol, atol=atol,
                             events=evs, first_step=min(dt / 8.0, tb - ta))
