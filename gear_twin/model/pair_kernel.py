@@ -30,10 +30,14 @@ every pair is classified again by the sign of its gap at the event.
 
 Body modes: q_i'' + 2 zeta_i w_i q_i' + w_i^2 q_i = sum_j P_ij(phi) F_j(t), with F_j the force
 of pair j (its spring force plus the share k_j / K of the damping force) and P_ij the modal
-participation of a unit force at pair j's contact position, linear in phase inside a cell (the
-model refines the table's cells until it is, see dynamics.pair_participation). The modal force
-is smooth inside a piece, so the exponential quadrature of dynamics.py (degree 4 on the Lobatto
-nodes against e^{lambda (h - s)}) applies unchanged, without kinks.
+participation of a unit force at pair j's contact position, piecewise linear in phase: linear
+between a cell's ends and its kinks (dynamics.PairKinks: where the slot's position crosses a
+node of the FE basis, which is linear in s between them). Each pair's segment line at the
+piece start drives the exponential quadrature of dynamics.py (degree 4 on the Lobatto nodes
+against e^{lambda (h - s)}); every kink a touching pair crosses inside the piece adds its
+slope change exactly (_modal_kinks, as dynamics.py does for a 'linear' ModalSet), so pieces
+end at cell boundaries and contact events only, not at kinks (~150-250 ns a kink at 20 modes
+against ~350 ns for the extra piece a cell cut cost, measured on the twin's FE basis).
 
 Cost of a piece (what a table-cell crossing or an event adds; bench/dynamics.py):
 - mesh: the series (~5 multiply-adds per term), evaluated at the four inner Lobatto nodes in one
