@@ -951,9 +951,7 @@ def _build_pair_tables(model):
             term *= z / n_t
             n_t += 1
         tk_n[b] = min(n_t + 1, n_rows)
-    tk2 = np.empty((n_rows, 2 * nm))
-    tk2[:, 0::2] = model._tables['T_re']
-    tk2[:, 1::2] = model._tables['T_im']
+    tk2 = np.concatenate([model._tables['T_re'], model._tables['T_im']], axis=1)
     c = np.ascontiguousarray
     return {'cph': c(cph), 'k0t': c(k0), 'kst': c(k1), 'kqt': c(k2), 'r0t': c(r0),
             'rst': c(slope), 'rqt': c(curv), 'hcap': HCAP_OMEGA / omega_max,

@@ -542,8 +542,8 @@ def _kink_closed(h, yy, lim, lam_re, lam_im, gco, acc):
                 en = (ym * ez - (b + 1.0) * em) / zc
                 tot += gco[b] * (yy * em - en)
                 em = en
-            acc[2 * i] = tot.real * h2
-            acc[2 * i + 1] = tot.imag * h2
+            acc[i] = tot.real * h2
+            acc[lam_re.size + i] = tot.imag * h2
 
 
 @_jit
@@ -558,7 +558,7 @@ def _modal_kinks(j, g, w0, span, h, dt, fbar, fjn, kwt, kapt, gmat, tk2, rcoef, 
     (s - s_k) F_j(s) ds with F_j the node interpolant of the pair's force. With y = 1 - s / h,
     Y = 1 - s_k / h and F_j(1 - y) = sum_b g_b y^b: h^2 sum_d (lambda h)^d / d! w_d,
     w_d = sum_b g_b Y^(d+b+2) / ((d+b+1) (d+b+2)), summed with (lambda dt)^d / d! (tk2: real
-    and imaginary parts interleaved, one loop of 2 N) and (h / dt)^d folded into w_d, as many
+    parts, then imaginary parts: one loop of 2 N) and (h / dt)^d folded into w_d, as many
     terms as |lambda|_max h Y needs (tk_n, by bins of it up to min(|lambda|_max dt,
     KINK_TAYLOR_LIMIT)); modes with |lambda| h Y > KINK_TAYLOR_LIMIT by the exact upward
     recurrence E_m = int_0^Y e^{z y} y^m dy = (Y^m e^{zY} - m E_(m-1)) / z (_kink_closed).
@@ -605,9 +605,14 @@ def _modal_kinks(j, g, w0, span, h, dt, fbar, fjn, kwt, kapt, gmat, tk2, rcoef, 
         if d < n_d:
             wd[d] = qa * (gy0 * rcoef[d] + gy1 * rcoef[d + 1] + gy2 * rcoef[d + 2]
                           + gy3 * rcoef[d + 3] + gy4 * rcoef[d + 4])
+        # n_d >= 2 (tk_n): the first two terms set acc.
+        w_a = wd[0]
+        w_b = wd[1]
+        ta = tk2[0]
+        tb = tk2[1]
         for i in range(n2):
-            acc[i] = 0.0
-        d = 0
+            acc[i] = ta[i] * w_a + tb[i] * w_b
+        d = 2
         while d + 1 < n_d:
             # Two terms a pass over the modes.
             w_a = wd[d]
@@ -628,8 +633,8 @@ def _modal_kinks(j, g, w0, span, h, dt, fbar, fjn, kwt, kapt, gmat, tk2, rcoef, 
         kap = kapt[j, g]
         for i in range(nm):
             kp = kap[i] * fbar
-            er[i] += kp * acc[2 * i]
-            ei[i] += kp * acc[2 * i + 1]
+            er[i] += kp * acc[i]
+            ei[i] += kp * acc[nm + i]
         g += 1
 
 
@@ -648,7 +653,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
     the pair can touch; p0t, pst (J, G, N): the participation's line p0 + ps u of each segment
     (u the phase since the cell start), segst (J, P + 1) each cell's first segment, kwt (J, G)
     where a segment ends at a kink (inf: the cell end) and kapt (J, G, N) its slope change per
-    unit phase (dynamics._pair_segments); gmat, tk2 (lambda dt)^d / d! (re, im interleaved),
+    unit phase (dynamics._pair_segments); gmat, tk2 (lambda dt)^d / d! (re then im, (D, 2N)),
     rcoef, tk_n: the kink integral's tables (dynamics._build_tables' G, T, R; term counts);
     hcap: the longest piece (s) the
     series takes (HCAP_OMEGA / omega_max). st:
