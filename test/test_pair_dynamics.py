@@ -404,7 +404,9 @@ def test_participation_kinks_inside_cells_against_solve_ivp(gearset, rate):
         np.testing.assert_allclose(pair_participation_at(model, ph)[ok],
                                    participation_by_interp(table, basis, n_modes, ph)[ok],
                                    rtol=0, atol=1e-13)
-    torque, speed = run_inputs(gs, 160, 5800.0, ripple=1.3, f_ripple=1500.0, rate=rate)
+    # 160 steps at 50 kHz, 50 at 4 kHz (12.5 ms, ~45 mesh cycles: the reference is the cost).
+    torque, speed = run_inputs(gs, 160 if rate > 1e4 else 50, 5800.0, ripple=1.3,
+                               f_ripple=1500.0, rate=rate)
     runs = {}
     for name, m in (('kinks', model), ('cell lines', with_pairs(model, table, part))):
         st = DynamicsState(m)
@@ -413,6 +415,9 @@ def test_participation_kinks_inside_cells_against_solve_ivp(gearset, rate):
     ref_state = DynamicsState(model)
     ref_state.reset(torque=torque[0], phase=0.3)
     ref = solve_pair_reference(model, ref_state, torque, speed)
+    # At 4 kHz the reference itself moves by 2.9e-8 of the peak force between rtol 1e-10 and
+    # 1e-12; the kernel is within 4.7e-8 of the latter (measured; the mesh, which the modes
+    # do not feed back into, sets it).
     compare(runs['kinks'], ref, 2e-8 if rate > 1e4 else 1e-7)
     # Without the kinks (each cell's line through its end values) the modes are visibly off:
     # the test sees the kink terms.

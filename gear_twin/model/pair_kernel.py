@@ -655,8 +655,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
     where a segment ends at a kink (inf: the cell end) and kapt (J, G, N) its slope change per
     unit phase (dynamics._pair_segments); gmat, tk2 (lambda dt)^d / d! (re then im, (D, 2N)),
     rcoef, tk_n: the kink integral's tables (dynamics._build_tables' G, T, R; term counts);
-    hcap: the longest piece (s) the
-    series takes (HCAP_OMEGA / omega_max). st:
+    hcap: the longest piece (s) the series takes (HCAP_OMEGA / omega_max). st:
     time, phase, x, x', last torque, last speed, contact flag, mesh cycle; act (J,) int8 pair
     states (1 drive, 0 open, -1 back flank). out (8, n): t, phase, mesh frequency, x, x',
     force, contact stiffness, mesh cycle; pair_out (n, J) pair forces (N).
