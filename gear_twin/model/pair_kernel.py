@@ -40,18 +40,23 @@ end at cell boundaries and contact events only, not at kinks (~150-250 ns a kink
 against ~350 ns for the extra piece a cell cut cost, measured on the twin's FE basis).
 
 Cost of a piece (what a table-cell crossing or an event adds; bench/dynamics.py):
-- mesh: the series (~5 multiply-adds per term), evaluated at the four inner Lobatto nodes in one
-  loop of four independent Horner chains;
+- mesh: the series (~5 multiply-adds per term; the five coefficients with polynomial forcing
+  peeled out of the loop, whose forcing select otherwise halved its speed: ~60 against ~120 ns
+  for 17 terms, measured), evaluated at the four inner Lobatto nodes in one loop of four
+  independent Horner chains; a step that ends inside the cell the next one starts in carries
+  its pair states over (no classification at the next step's start);
 - event scan: a pair flank is searched only if its gap can reach 0 at a node or its rate
   changes sign (bounds from the node extrema of delta and delta' and the gap's own quartic);
   the search itself (Hermite grazing estimate, bisection, safeguarded Newton) is out of line,
   with the classification after an event, so the hot loop stays small;
 - modes: the quadrature's monomial coefficients b_m = h sum_n C[n, m] u_n are formed per
-  touching pair (mode-free) and then mapped to the modes by the participation (p0, slope);
-  phi_5(lambda h) is the Taylor series sum_q tq[q] (h / dt)^q with per-mode coefficients
-  tq[q] = (lambda dt)^q / (q + 5)! precomputed, phi_4..phi_0 by the stable downward recurrence
-  fused with the propagation and the quadrature in one loop over the modes (~20 ns per mode
-  and piece); full steps take precomputed weights.
+  touching pair (mode-free) and then mapped to the modes by the participation (p0, slope):
+  with at most two touching pairs inside the one loop over the modes that also runs the
+  stable downward recurrence phi_4..phi_0, the propagation and the quadrature
+  (modal_taylor_update_pairs; ~50 ns a piece at 20 modes against ~200 ns for the per-m
+  loops); phi_5(lambda h) is the Taylor series sum_q tq[q] (h / dt)^q with per-mode
+  coefficients tq[q] = (lambda dt)^q / (q + 5)! precomputed, two terms a pass over the modes
+  (~80 ns at 14 terms and 20 modes); full steps take precomputed weights.
 """
 
 import cmath
