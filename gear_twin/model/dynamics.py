@@ -1222,6 +1222,57 @@ def _k_gap(s, regime, ex, m, x, v, fa, g1, hx, hv, px0, pxs, xh_re, xh_im, omh, 
     return xj, vj
 
 
+@_inline
+def _k_monomials(cmat, uu, bm, h):
+    """bm[m, i] = h sum_j cmat[j, m] uu[j, i] over the 5 Lobatto nodes, one loop over the modes."""
+    c00 = cmat[0, 0] * h
+    c01 = cmat[0, 1] * h
+    c02 = cmat[0, 2] * h
+    c03 = cmat[0, 3] * h
+    c04 = cmat[0, 4] * h
+    c10 = cmat[1, 0] * h
+    c11 = cmat[1, 1] * h
+    c12 = cmat[1, 2] * h
+    c13 = cmat[1, 3] * h
+    c14 = cmat[1, 4] * h
+    c20 = cmat[2, 0] * h
+    c21 = cmat[2, 1] * h
+    c22 = cmat[2, 2] * h
+    c23 = cmat[2, 3] * h
+    c24 = cmat[2, 4] * h
+    c30 = cmat[3, 0] * h
+    c31 = cmat[3, 1] * h
+    c32 = cmat[3, 2] * h
+    c33 = cmat[3, 3] * h
+    c34 = cmat[3, 4] * h
+    c40 = cmat[4, 0] * h
+    c41 = cmat[4, 1] * h
+    c42 = cmat[4, 2] * h
+    c43 = cmat[4, 3] * h
+    c44 = cmat[4, 4] * h
+    u0r = uu[0]
+    u1r = uu[1]
+    u2r = uu[2]
+    u3r = uu[3]
+    u4r = uu[4]
+    b0r = bm[0]
+    b1r = bm[1]
+    b2r = bm[2]
+    b3r = bm[3]
+    b4r = bm[4]
+    for i in range(u0r.size):
+        u0 = u0r[i]
+        u1 = u1r[i]
+        u2 = u2r[i]
+        u3 = u3r[i]
+        u4 = u4r[i]
+        b0r[i] = c00 * u0 + c10 * u1 + c20 * u2 + c30 * u3 + c40 * u4
+        b1r[i] = c01 * u0 + c11 * u1 + c21 * u2 + c31 * u3 + c41 * u4
+        b2r[i] = c02 * u0 + c12 * u1 + c22 * u2 + c32 * u3 + c42 * u4
+        b3r[i] = c03 * u0 + c13 * u1 + c23 * u2 + c33 * u3 + c43 * u4
+        b4r[i] = c04 * u0 + c14 * u1 + c24 * u2 + c34 * u3 + c44 * u4
+
+
 @_kernel_jit
 def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi,
             lam_re, lam_im, omega_d, p_phase, p_inv, p_values, wr, wi, edr, edi, nodes, cmat,
@@ -1583,12 +1634,9 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                     for i in range(nm):
                         uj[i] = f * (((c0[i] * ds + c1[i]) * ds + c2[i]) * ds + c3[i])
                 if not fast:
-                    for mm in range(NN):
-                        for i in range(nm):
-                            acc_b = 0.0
-                            for j in range(NN):
-                                acc_b += cmat[j, mm] * uu[j, i]
-                            bm[mm, i] = acc_b * h
+                    # b_m = h sum_j C[j, m] u_j of every mode in one loop over the modes (the
+                    # 5 x 5 C in registers; a loop over j innermost ran 2x slower, measured).
+                    _k_monomials(cmat, uu, bm, h)
                     for i in range(nm):
                         zr[i] = lam_re[i] * h
                         zi[i] = lam_im[i] * h
