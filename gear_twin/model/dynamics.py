@@ -55,7 +55,6 @@ separation shorter than that which opens and closes between two nodes is missed;
 runs at the step's mean mesh frequency (exact for constant speed).
 """
 
-import cmath
 from dataclasses import dataclass
 import math
 
@@ -63,8 +62,9 @@ from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
 from gear_twin.model.pair_kernel import (_modal_piece_upward, HCAP_OMEGA, KINK_BINS,
-                                         KINK_TAYLOR_LIMIT, modal_taylor_update, NT_MAX,
-                                         pair_kernel, PIECE_TAYLOR_TERMS, TQ_BINS)
+                                         kink_integral_closed, KINK_TAYLOR_LIMIT,
+                                         modal_taylor_update, NT_MAX, pair_kernel,
+                                         PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
 from gear_twin.model.params import ConfigError
 import numba
@@ -1750,16 +1750,8 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                                 # (upward: stable for |z Y| > 2).
                                 for i in range(nm):
                                     if math.hypot(lam_re[i], lam_im[i]) > lim:
-                                        zc = complex(lam_re[i] * h, lam_im[i] * h)
-                                        ez = cmath.exp(zc * yy)
-                                        em = (ez - 1.0) / zc
-                                        ym = 1.0
-                                        tot = 0.0j
-                                        for b in range(nn):
-                                            ym *= yy
-                                            en = (ym * ez - (b + 1.0) * em) / zc
-                                            tot += gco[b] * (yy * em - en)
-                                            em = en
+                                        tot = kink_integral_closed(lam_re[i], lam_im[i], h, yy,
+                                                                   gco)
                                         zr[i] = tot.real * h2
                                         zi[i] = tot.imag * h2
                             for i in range(nm):

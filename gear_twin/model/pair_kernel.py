@@ -140,6 +140,25 @@ def _ste_series(ste_a, ste_psi, pa, fbar, h, es):
 
 
 @_inline
+def _series_step(n, g, co, st):
+    """
+    One coefficient of _series: st = (b_n-2, b_n-1, b_n, b_n+1, max |b|) -> the same one on.
+
+    co = (1 / (f0 m), f0, f1, f2, c / h, m / h^2, k0, k1 h, k2 h^2) of the piece, g the forcing
+    of coefficient n + 2.
+    """
+    den0, f0, f1, f2, cd, mm, k0, k1, k2 = co
+    bm2, bm1, b0, b1, big = st
+    fl = float(n)
+    dn = den0 * RECIP2[n]
+    an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
+    bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
+    cn = k1 + f2 * cd * (fl - 1.0)
+    b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
+    return (bm1, b0, b1, b, max(big, abs(b)))
+
+
+@_inline
 def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
     """
     Taylor coefficients ta[n] of the mesh deflection over a piece in sigma = s / h; their count.
@@ -172,57 +191,28 @@ def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
     q4 = rp[4] * h2 * h2
     ta[0] = x
     ta[1] = v * h
-    big = abs(ta[0]) + abs(ta[1])
-    bm2 = 0.0               # b_{n-2}
-    bm1 = 0.0               # b_{n-1}
-    b0 = ta[0]              # b_n
-    b1 = ta[1]              # b_{n+1}
+    co = (den0, f0, f1, f2, cd, mm, k0, k1, k2)
+    st = (0.0, 0.0, ta[0], ta[1], abs(ta[0]) + abs(ta[1]))
     # The five coefficients with polynomial forcing, then the homogeneous rest in a loop of
     # its own (a forcing select inside the one loop kept it from being scheduled: 2x slower).
     for n in range(5):
-        fl = float(n)
         g = q0 if n == 0 else (q1 if n == 1 else (q2 if n == 2 else (q3 if n == 3 else q4)))
         if nh > 0:
             g += k0 * es[n] + (k1 * es[n - 1] if n >= 1 else 0.0) \
                 + (k2 * es[n - 2] if n >= 2 else 0.0)
-        dn = den0 * RECIP2[n]
-        an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
-        bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
-        cn = k1 + f2 * cd * (fl - 1.0)
-        b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
-        ta[n + 2] = b
-        bm2 = bm1
-        bm1 = b0
-        b0 = b1
-        b1 = b
-        ab = abs(b)
-        if ab > big:
-            big = ab
-    if abs(b1) + abs(b0) <= SERIES_TOL * big:
+        st = _series_step(n, g, co, st)
+        ta[n + 2] = st[3]
+    if abs(st[3]) + abs(st[2]) <= SERIES_TOL * st[4]:
         return 7
-    nt = ta.size
     for n in range(5, ta.size - 2):
-        fl = float(n)
         g = 0.0
         if nh > 0:
             g = k0 * es[n] + k1 * es[n - 1] + k2 * es[n - 2]
-        dn = den0 * RECIP2[n]
-        an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
-        bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
-        cn = k1 + f2 * cd * (fl - 1.0)
-        b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
-        ta[n + 2] = b
-        bm2 = bm1
-        bm1 = b0
-        b0 = b1
-        b1 = b
-        ab = abs(b)
-        if ab > big:
-            big = ab
-        if ab + abs(b0) <= SERIES_TOL * big:
-            nt = n + 3
-            break
-    return nt
+        st = _series_step(n, g, co, st)
+        ta[n + 2] = st[3]
+        if abs(st[3]) + abs(st[2]) <= SERIES_TOL * st[4]:
+            return n + 3
+    return ta.size
 
 
 @_inline
@@ -620,22 +610,35 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, ta, nt, hser, ste_a, 
     return best, slot, ev_side
 
 
+@_inline
+def kink_integral_closed(lr, li, h, yy, gco):
+    """
+    sum_b gco[b] int_0^Y e^{z y} (Y - y) y^b dy of one mode (z = lambda h), in closed form.
+
+    With E_m = int_0^Y e^{z y} y^m dy = (Y^m e^{zY} - m E_{m-1}) / z (upward: stable for
+    |z Y| > 2, where the kinks' Taylor series would need many terms); the kink term of a piece
+    (this kernel's _modal_kinks and dynamics.py's 'linear' ModalSet) is h^2 times it.
+    """
+    zc = complex(lr * h, li * h)
+    ez = cmath.exp(zc * yy)
+    em = (ez - 1.0) / zc
+    ym = 1.0
+    tot = 0.0j
+    for b in range(NN):
+        ym *= yy
+        en = (ym * ez - (b + 1.0) * em) / zc
+        tot += gco[b] * (yy * em - en)
+        em = en
+    return tot
+
+
 @_jit
 def _kink_closed(h, yy, lim, lam_re, lam_im, gco, acc):
     """Kink integral of the modes with |lambda| > lim (h Y |lambda| > the Taylor range)."""
     h2 = h * h
     for i in range(lam_re.size):
         if math.hypot(lam_re[i], lam_im[i]) > lim:
-            zc = complex(lam_re[i] * h, lam_im[i] * h)
-            ez = cmath.exp(zc * yy)
-            em = (ez - 1.0) / zc
-            ym = 1.0
-            tot = 0.0j
-            for b in range(NN):
-                ym *= yy
-                en = (ym * ez - (b + 1.0) * em) / zc
-                tot += gco[b] * (yy * em - en)
-                em = en
+            tot = kink_integral_closed(lam_re[i], lam_im[i], h, yy, gco)
             acc[i] = tot.real * h2
             acc[lam_re.size + i] = tot.imag * h2
 
