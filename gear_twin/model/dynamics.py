@@ -1056,17 +1056,24 @@ def pair_participation_at(model, phase):
     (PairKinks: piecewise linear in phase).
     """
     table = model.pairs
-    pp = _pair_participation_table(model)
     frac = float(np.mod(phase, 1.0))
     cell = int(np.searchsorted(table.phase, frac, side='right') - 1)
+    return participation_in_cell(table, _pair_participation_table(model), pair_kinks(model),
+                                 cell, frac - table.phase[cell])
+
+
+def participation_in_cell(table, pp, kinks, cell, u):
+    """
+    P (J, N) of every slot at phase u past the start of `cell`: line plus kink hats.
+
+    pp (J, P, 2, N) the values at the cells' starts and ends, kinks a PairKinks or None (the
+    formula of PairKinks); for pair_participation_at and the solve_ivp reference.
+    """
     width = table.cell_end[cell] - table.phase[cell]
-    u = frac - table.phase[cell]
     p = pp[:, cell, 0] + (pp[:, cell, 1] - pp[:, cell, 0]) * (u / width)
-    kinks = pair_kinks(model)
     if kinks is not None:
-        sel = np.flatnonzero((kinks.phase > table.phase[cell])
-                             & (kinks.phase < table.cell_end[cell]))
-        for k in sel:
+        for k in np.flatnonzero((kinks.phase > table.phase[cell])
+                                & (kinks.phase < table.cell_end[cell])):
             uk = kinks.phase[k] - table.phase[cell]
             p[kinks.slot[k]] += kinks.slope_change[k] * (max(0.0, u - uk)
                                                          - (width - uk) * u / width)

@@ -140,25 +140,6 @@ def _ste_series(ste_a, ste_psi, pa, fbar, h, es):
 
 
 @_inline
-def _series_step(n, g, co, st):
-    """
-    One coefficient of _series: st = (b_n-2, b_n-1, b_n, b_n+1, max |b|) -> the same one on.
-
-    co = (1 / (f0 m), f0, f1, f2, c / h, m / h^2, k0, k1 h, k2 h^2) of the piece, g the forcing
-    of coefficient n + 2.
-    """
-    den0, f0, f1, f2, cd, mm, k0, k1, k2 = co
-    bm2, bm1, b0, b1, big = st
-    fl = float(n)
-    dn = den0 * RECIP2[n]
-    an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
-    bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
-    cn = k1 + f2 * cd * (fl - 1.0)
-    b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
-    return (bm1, b0, b1, b, max(big, abs(b)))
-
-
-@_inline
 def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
     """
     Taylor coefficients ta[n] of the mesh deflection over a piece in sigma = s / h; their count.
@@ -191,28 +172,57 @@ def _series(ta, x, v, h, m, ca, cs, kp, rp, fa, g1, es, nh):
     q4 = rp[4] * h2 * h2
     ta[0] = x
     ta[1] = v * h
-    co = (den0, f0, f1, f2, cd, mm, k0, k1, k2)
-    st = (0.0, 0.0, ta[0], ta[1], abs(ta[0]) + abs(ta[1]))
+    big = abs(ta[0]) + abs(ta[1])
+    bm2 = 0.0               # b_{n-2}
+    bm1 = 0.0               # b_{n-1}
+    b0 = ta[0]              # b_n
+    b1 = ta[1]              # b_{n+1}
     # The five coefficients with polynomial forcing, then the homogeneous rest in a loop of
     # its own (a forcing select inside the one loop kept it from being scheduled: 2x slower).
     for n in range(5):
+        fl = float(n)
         g = q0 if n == 0 else (q1 if n == 1 else (q2 if n == 2 else (q3 if n == 3 else q4)))
         if nh > 0:
             g += k0 * es[n] + (k1 * es[n - 1] if n >= 1 else 0.0) \
                 + (k2 * es[n - 2] if n >= 2 else 0.0)
-        st = _series_step(n, g, co, st)
-        ta[n + 2] = st[3]
-    if abs(st[3]) + abs(st[2]) <= SERIES_TOL * st[4]:
+        dn = den0 * RECIP2[n]
+        an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
+        bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
+        cn = k1 + f2 * cd * (fl - 1.0)
+        b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
+        ta[n + 2] = b
+        bm2 = bm1
+        bm1 = b0
+        b0 = b1
+        b1 = b
+        ab = abs(b)
+        if ab > big:
+            big = ab
+    if abs(b1) + abs(b0) <= SERIES_TOL * big:
         return 7
+    nt = ta.size
     for n in range(5, ta.size - 2):
+        fl = float(n)
         g = 0.0
         if nh > 0:
             g = k0 * es[n] + k1 * es[n - 1] + k2 * es[n - 2]
-        st = _series_step(n, g, co, st)
-        ta[n + 2] = st[3]
-        if abs(st[3]) + abs(st[2]) <= SERIES_TOL * st[4]:
-            return n + 3
-    return ta.size
+        dn = den0 * RECIP2[n]
+        an = (f0 * cd * (fl + 1.0) + f1 * mm * (fl + 1.0) * fl) * dn
+        bn = k0 + f1 * cd * fl + f2 * mm * fl * (fl - 1.0)
+        cn = k1 + f2 * cd * (fl - 1.0)
+        b = (g - bn * b0 - cn * bm1 - k2 * bm2) * dn - an * b1
+        ta[n + 2] = b
+        bm2 = bm1
+        bm1 = b0
+        b0 = b1
+        b1 = b
+        ab = abs(b)
+        if ab > big:
+            big = ab
+        if ab + abs(b0) <= SERIES_TOL * big:
+            nt = n + 3
+            break
+    return nt
 
 
 @_inline

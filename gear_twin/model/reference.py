@@ -230,7 +230,8 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     """
     from scipy.integrate import solve_ivp
 
-    from gear_twin.model.dynamics import _pair_participation_table, pair_kinks
+    from gear_twin.model.dynamics import (_pair_participation_table, pair_kinks,
+                                          participation_in_cell)
 
     table = model.pairs
     torque, n, dt, t0, tk, force, freq, phase_k = _input_grid(model, state, torque, speed)
@@ -248,16 +249,7 @@ def solve_pair_reference(model, state, torque, speed, method='DOP853', rtol=1e-1
     kink_phase = np.zeros(0) if not nm or kinks is None else np.unique(kinks.phase)
 
     def participation(cell, u):
-        """P (J, N) of every slot at phase u past the start of `cell`: line + kink hats."""
-        width = cell_end[cell] - table.phase[cell]
-        p = pp[:, cell, 0] + (pp[:, cell, 1] - pp[:, cell, 0]) * (u / width)
-        if kinks is not None:
-            for k in np.flatnonzero((kinks.phase > table.phase[cell])
-                                    & (kinks.phase < cell_end[cell])):
-                uk = kinks.phase[k] - table.phase[cell]
-                p[kinks.slot[k]] += kinks.slope_change[k] * (max(u - uk, 0.0)
-                                                             - (width - uk) * u / width)
-        return p
+        return participation_in_cell(table, pp, kinks, cell, u)
 
     def step_of(t):
         return min(max(int((t - t0) / dt), 0), n - 1)
