@@ -198,3 +198,41 @@ def test_pair_model_ltca_fast_path_equals_advance(gearset, basis20, with_basis):
         block, _ = step(ref, fast, t, np.full(n, rpm * math.pi / 30.0), 50)
         np.testing.assert_array_equal(ref.state.pair_states, fast.state.pair_states)
     assert np.any(block.contact != 1)
+
+
+def _sharing(args):
+    """Return the (i, j) positions of array arguments that share memory."""
+    arrays = [(i, a) for i, a in enumerate(args) if isinstance(a, np.ndarray)]
+    return [(i, j) for k, (i, a) in enumerate(arrays) for j, b in arrays[k + 1:]
+            if np.shares_memory(a, b)]
+
+
+@pytest.mark.parametrize('model', ['square_wave', 'ltca'])
+def test_kernel_arguments_share_no_memory(gearset, basis20, model):
+    # The kernels are compiled with their array arguments marked noalias
+    # (jit_options.NoAliasCompiler): a written array that overlaps another argument would be
+    # undefined behaviour. The argument lists of dynamics.advance and of the fast paths'
+    # workspaces must be distinct allocations (the table of a model included).
+    from gear_twin.model.dynamics import (DynamicsState, kernel_args, pair_kernel_args,
+                                          PAIR_SPEED_ARG, PAIR_TORQUE_ARG, SPEED_ARG,
+                                          TORQUE_ARG)
+
+    gs = gearset.with_model(stiffness_model=model, backlash=20e-6)
+    ref, fast = twin_pair(gs, basis20)
+    n = 100
+    step(ref, fast, np.full(n, gs.rating.torque), np.full(n, gs.rating.speed), 50)
+    kargs = fast._fast.kargs        # torque and speed: the last block's inputs
+    m = fast.model
+    tq, w = np.zeros(n), np.zeros(n)
+    if m.pairs is None:
+        assert kargs[TORQUE_ARG].size == kargs[SPEED_ARG].size == n
+        args = kernel_args(m, DynamicsState(m), tq, w, np.empty((7, n)),
+                           np.empty(n, np.int8), np.empty((n, m.n_modes)))
+    else:
+        assert kargs[PAIR_TORQUE_ARG].size == kargs[PAIR_SPEED_ARG].size == n
+        args = pair_kernel_args(m, DynamicsState(m), tq, w, np.empty((8, n)),
+                                np.empty((n, m.pairs.n_slots)), np.empty(n, np.int8),
+                                np.empty((n, m.n_modes)))
+    assert sum(isinstance(a, np.ndarray) for a in kargs) > 40
+    assert _sharing(kargs) == []
+    assert _sharing(args) == []

@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import math
 
 from gear_twin.model.geometry import pair_geometry
+from gear_twin.model.jit_options import FASTMATH, NoAliasCompiler
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
 from gear_twin.model.pair_kernel import (_modal_piece_upward, HCAP_OMEGA, KINK_BINS,
@@ -648,7 +649,7 @@ class DynamicsState:
     def modal_q(self):
         """Modal coordinates q (N,)."""
         t = self._model._tables
-        return self._ei / t['omega_d'] if self._model.modal is not None else np.zeros(0)
+        return self._ei * t['inv_omega_d'] if self._model.modal is not None else np.zeros(0)
 
     @property
     def modal_qd(self):
@@ -703,34 +704,51 @@ def advance(model, state, torque, speed):
     # Output arrays only for the kernel that fills them: an unused (n, N) block is a fresh
     # allocation whose pages the next one faults in again (~100 ns a step with 20 modes).
     n = torque.size
-    nm = model.n_modes
-    t = model._tables
     out = np.empty((7, n))
     contact = np.empty(n, dtype=np.int8)
-    modal_q = np.empty((n, nm))
+    modal_q = np.empty((n, model.n_modes))
     if n == 0:
         return _block(model, out, contact, modal_q, torque)
     if state.last_torque is None:
         state.last_torque = float(torque[0])
     if state.last_speed is None:
         state.last_speed = float(speed[0])
-    # The kernel updates the state's own arrays in place (time, phase, x, x', last samples,
-    # contact; eta real and imaginary parts).
-    st, er, ei = state._st, state._er, state._ei
+    _kernel(*kernel_args(model, state, torque, speed, out, contact, modal_q))
+    return _block(model, out, contact, modal_q, torque)
+
+
+#: Positions of torque and speed in kernel_args (set per call).
+TORQUE_ARG, SPEED_ARG = 27, 28
+
+
+def kernel_args(model, state, torque, speed, out, contact, modal_q):
+    """
+    Return the single-stiffness kernel's argument list (the state's own arrays, fresh scratch).
+
+    The kernel updates the state's arrays in place (time, phase, x, x', last samples, contact;
+    eta real and imaginary parts). Every array is its own allocation: the kernel is compiled
+    with its array arguments marked noalias (jit_options.NoAliasCompiler).
+    """
+    t = model._tables
+    nm = model.n_modes
     nn, nh = t['nodes'].size, t['ste_a'].size
-    _kernel(model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
+    nt = t['T_re'].shape
+    args = [model.dt, model.equivalent_mass, model.mesh_damping, model.backlash,
             t['bp'], t['levels'], t['E'], t['ste_a'], t['ste_psi'],
             1.0 / model.base_radius_pinion, model.pinion_teeth / (2.0 * math.pi),
-            t['lam_re'], t['lam_im'], t['omega_d'], t['p_phase'], t['p_inv'], t['p_values'],
-            t['W_re'],
-            t['W_im'], t['Edt_re'], t['Edt_im'], t['nodes'], t['C'], t['ifact'], st, er, ei,
-            torque, speed, out, contact, modal_q, t['p_linear'], t['T_re'], t['T_im'], t['G'],
-            np.empty(t['T_re'].shape), np.empty(t['T_re'].shape), np.empty(nn),
-            np.empty(t['T_re'].shape[0]), np.empty(t['T_re'].shape[0] + nn), t['R'],
-            np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nh),
-            np.empty(nh), np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)),
-            np.empty((nn + 1, nm)), np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm))
-    return _block(model, out, contact, modal_q, torque)
+            t['lam_re'], t['lam_im'], t['inv_omega_d'], t['p_phase'], t['p_inv'], t['p_values'],
+            t['W_re'], t['W_im'], t['Edt_re'], t['Edt_im'], t['nodes'], t['C'], t['ifact'],
+            state._st, state._er, state._ei, torque, speed, out, contact, modal_q,
+            t['p_linear'], t['T_re'], t['T_im'], t['G'],
+            np.empty(nt), np.empty(nt), np.empty(nn),                  # tz_re, tz_im, gco
+            np.empty(nt[0]), np.empty(nt[0] + nn), t['R'],            # wd, ypw, rcoef
+            np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn),   # xs, vs, fd, svals
+            np.empty(nh), np.empty(nh), np.empty(nh),                 # xh_re, xh_im, omh
+            np.empty((nn, nm)), np.empty((nn, nm)),                   # uu, bm
+            np.empty((nn + 1, nm)), np.empty((nn + 1, nm)),           # pr, pi
+            np.empty(nm), np.empty(nm)]                               # zr, zi
+    assert args[TORQUE_ARG] is torque and args[SPEED_ARG] is speed
+    return args
 
 
 #: Positions of torque and speed in pair_kernel_args (set per call).
@@ -738,7 +756,12 @@ PAIR_TORQUE_ARG, PAIR_SPEED_ARG = 34, 35
 
 
 def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_q):
-    """Return the pair kernel's argument list (the state's own arrays, fresh scratch)."""
+    """
+    Return the pair kernel's argument list (the state's own arrays, fresh scratch).
+
+    Every array is its own allocation: the kernel is compiled with its array arguments marked
+    noalias (jit_options.NoAliasCompiler).
+    """
     t = model._tables
     nm, nj = model.n_modes, model.pairs.n_slots
     nn = LOBATTO.size
@@ -746,7 +769,7 @@ def pair_kernel_args(model, state, torque, speed, out, pair_out, contact, modal_
             model.pairs.series_compliance, 1.0 / model.base_radius_pinion,
             model.pinion_teeth / (2.0 * math.pi), t['hcap'], t['cph'], t['k0t'], t['kst'],
             t['kqt'], t['r0t'], t['rst'], t['rqt'], t['okt'], t['ste_a'], t['ste_psi'],
-            t['lam_re'], t['lam_im'], t['omega_d'], t['p0t'], t['pst'], t['W_re'], t['W_im'],
+            t['lam_re'], t['lam_im'], t['inv_omega_d'], t['p0t'], t['pst'], t['W_re'], t['W_im'],
             t['Edt_re'], t['Edt_im'], t['nodes'], t['C'], t['ifact'], state._st, state._act,
             state._er, state._ei, torque, speed, out, pair_out, contact, modal_q,
             np.empty(nn), np.empty(nn), np.empty(nn),                  # xs, vs, svals
@@ -833,6 +856,7 @@ def _build_tables(model):
     ms = model.modal
     if ms is None:
         tables.update(lam=np.zeros(0, complex), omega=np.zeros(0), omega_d=np.zeros(0),
+                      inv_omega_d=np.zeros(0),
                       p_phase=np.array([0.0, 1.0]), p_values=np.zeros((1, 4, 0)), p_inv=1.0,
                       W=np.zeros((nodes.size, 0), complex), Edt=np.zeros(0, complex),
                       p_linear=False, T=np.zeros((1, 0), complex), R=np.ones(1 + nodes.size))
@@ -862,7 +886,8 @@ def _build_tables(model):
     powers[0] = 1.0
     for d in range(1, n_t + 1):
         powers[d] = powers[d - 1] * z / d
-    tables.update(lam=lam, omega=omega, omega_d=omega_d, p_phase=p_phase, p_values=p_values,
+    tables.update(lam=lam, omega=omega, omega_d=omega_d, inv_omega_d=1.0 / omega_d,
+                  p_phase=p_phase, p_values=p_values,
                   p_inv=p_inv, W=weights, Edt=np.exp(lam * dt), p_linear=p_linear, T=powers,
                   R=1.0 / ((np.arange(n_t + 1 + n) + 1.0) * (np.arange(n_t + 1 + n) + 2.0)))
     return _split_complex(tables)
@@ -1109,7 +1134,6 @@ def _split_complex(tables):
 # ---------------------------------------------------------------------------------------------
 # Compiled kernel
 
-FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': NaNs propagate
 # The kernel runs without Numba's reference counting (_nrt=False: all scratch arrays come from
 # Python) and with its array code written out in the loop body: passing ~25 arrays to helper
 # functions cost ~250 ns per call in reference-count updates and struct copies (measured),
@@ -1117,8 +1141,11 @@ FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': N
 # error_model='numpy': no zero-divisor check on a division (a check is a branch, and a branch
 # in a loop over the modes keeps it scalar: the modal_q output loop was ~12 % of the kernel's
 # time at 800 rpm, measured); no divisor in the kernels can be zero.
+# NoAliasCompiler: array arguments marked noalias, so the loops over the modes run without
+# runtime overlap checks on every entry (jit_options.py; 0.85-0.93x the kernel's time with 20
+# modes, measured). Every caller passes distinct arrays.
 _kernel_jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
-                         _nrt=False)
+                         _nrt=False, pipeline_class=NoAliasCompiler)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
                      inline='always', _nrt=False)
 
@@ -1282,7 +1309,7 @@ def _k_monomials(cmat, uu, bm, h):
 
 @_kernel_jit
 def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi,
-            lam_re, lam_im, omega_d, p_phase, p_inv, p_values, wr, wi, edr, edi, nodes, cmat,
+            lam_re, lam_im, inv_omega_d, p_phase, p_inv, p_values, wr, wi, edr, edi, nodes, cmat,
             ifact, st, er, ei, torque, speed, out, contact_out, modal_q,
             p_linear, tp_re, tp_im, gmat, tz_re, tz_im, gco, wd, ypw, rcoef,
             xs, vs, fd, svals, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi):
@@ -1801,7 +1828,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
         out[6, step] = k
         contact_out[step] = regime
         for i in range(nm):
-            modal_q[step, i] = ei[i] / omega_d[i]
+            modal_q[step, i] = ei[i] * inv_omega_d[i]
         phi0 = phi1
         f_prev = f_cur
         fz_prev = fz_cur

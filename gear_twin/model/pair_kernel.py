@@ -62,10 +62,10 @@ Cost of a piece (what a table-cell crossing or an event adds; bench/dynamics.py)
 import cmath
 import math
 
+from gear_twin.model.jit_options import FASTMATH, NoAliasCompiler
 import numba
 import numpy as np
 
-FASTMATH = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}   # no 'nnan'/'ninf': NaNs propagate
 NN = 5                        # Lobatto nodes per piece (compile-time constant)
 GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
 LOBATTO_GAP = math.sqrt(21.0) / 14.0   # widest interval between two Lobatto nodes (of h)
@@ -81,8 +81,10 @@ KINK_BINS = 64                # bins of |lambda|_max (h - s_k) for the kink seri
 RECIP2 = np.array([1.0 / ((n + 2) * (n + 1)) for n in range(NT_MAX)])   # a kernel constant
 
 # error_model='numpy': no zero-divisor branches (they keep loops scalar; see dynamics.py).
+# NoAliasCompiler: array arguments marked noalias (no runtime overlap checks before the loops
+# over the modes; jit_options.py). Every caller passes distinct arrays.
 _jit = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
-                  _nrt=False)
+                  _nrt=False, pipeline_class=NoAliasCompiler)
 _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='numpy',
                      inline='always', _nrt=False)
 
@@ -747,11 +749,11 @@ def _modal_kinks(j, g, w0, span, h, dt, fbar, fjn, kwt, kapt, gmat, tk2, rcoef, 
 
 @_jit
 def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt, r0t, rst, rqt,
-                okt, ste_a, ste_psi, lam_re, lam_im, omega_d, p0t, pst, wr, wi, edr, edi, nodes,
-                cmat, ifact, st, act, er, ei, torque, speed, out, pair_out, contact_out, modal_q,
-                xs, vs, svals, ra, rb, rc, ka, kb, kq, kend, rend, kp, rp, ta, es, uu, bm, pr, pi,
-                zr, zi, tq_re, tq_im, tq_n, fjn, abm, gscan, gcand, segst, kwt, kapt, gmat, tk2,
-                rcoef, tk_n, gseg, gco, wd, kacc):
+                okt, ste_a, ste_psi, lam_re, lam_im, inv_omega_d, p0t, pst, wr, wi, edr, edi,
+                nodes, cmat, ifact, st, act, er, ei, torque, speed, out, pair_out, contact_out,
+                modal_q, xs, vs, svals, ra, rb, rc, ka, kb, kq, kend, rend, kp, rp, ta, es, uu, bm,
+                pr, pi, zr, zi, tq_re, tq_im, tq_n, fjn, abm, gscan, gcand, segst, kwt, kapt, gmat,
+                tk2, rcoef, tk_n, gseg, gco, wd, kacc):
     """
     Advance the pair model over a block (see the module docstring; arrays updated in place).
 
@@ -1289,7 +1291,7 @@ def pair_kernel(dt, m, c, backlash, cs, rb1inv, z1_2pi, hcap, cph, k0t, kst, kqt
         out[7, step] = cycle_out
         contact_out[step] = flag
         for i in range(nm):
-            modal_q[step, i] = ei[i] / omega_d[i]
+            modal_q[step, i] = ei[i] * inv_omega_d[i]
         phi0 = phi1
         cycle = cycle_out
         f_prev = f_cur

@@ -26,7 +26,8 @@ import math
 from gear_twin.model import fatigue as fatigue_module
 from gear_twin.model import stress as stress_module
 from gear_twin.model.dynamics import (_kernel, advance, build_model, DynamicsState,
-                                      LOW_LOAD_FRACTION, ModalSet)
+                                      kernel_args, LOW_LOAD_FRACTION, ModalSet, SPEED_ARG,
+                                      TORQUE_ARG)
 from gear_twin.model.fatigue import (_damage_update, _rate_life, cycle_buffers, SNCurve,
                                      ToothDamage)
 from gear_twin.model.geometry import pair_geometry
@@ -661,20 +662,18 @@ class _FastPath:
     """
     The workspace of Twin.advance_windows for blocks of up to n samples.
 
-    kargs: the arguments of dynamics._kernel exactly as dynamics.advance passes them (the
-    model's tables, preallocated scratch, the DynamicsState's own state arrays, which the
-    kernel updates in place; torque and speed, slots 27 and 28, are set per call). ws: the
-    pipeline's _Workspace. Per-sample buffers are n long and rebuilt only when a longer block
-    comes; the fatigue arrays are Twin.fatigue's own (shared, not copied).
+    kargs: the arguments of dynamics._kernel exactly as dynamics.advance passes them
+    (dynamics.kernel_args: the model's tables, preallocated scratch, the DynamicsState's own
+    state arrays, which the kernel updates in place; torque and speed, slots TORQUE_ARG and
+    SPEED_ARG, are set per call). ws: the pipeline's _Workspace. Per-sample buffers are n long
+    and rebuilt only when a longer block comes; the fatigue arrays are Twin.fatigue's own
+    (shared, not copied).
     """
 
     def __init__(self, twin, n):
         """Build the workspace of twin for blocks of up to n samples."""
         model, tab, state = twin.model, twin.tables, twin.state
-        t = model._tables
         nm = model.n_modes
-        nn, nh = t['nodes'].size, t['ste_a'].size
-        nt = t['T_re'].shape
         self.n = n
         self.block_key = None         # (n, time constants) the block constants are for
         self.model, self.tables, self.state = model, tab, state
@@ -684,17 +683,8 @@ class _FastPath:
         dyn_out = np.zeros((7, n))
         contact = np.zeros(n, dtype=np.int8)
         modal_q = np.zeros((n, nm))
-        self.kargs = [
-            model.dt, model.equivalent_mass, model.mesh_damping, model.backlash, t['bp'],
-            t['levels'], t['E'], t['ste_a'], t['ste_psi'], 1.0 / model.base_radius_pinion,
-            model.pinion_teeth / (2.0 * math.pi), t['lam_re'], t['lam_im'], t['omega_d'],
-            t['p_phase'], t['p_inv'], t['p_values'], t['W_re'], t['W_im'], t['Edt_re'],
-            t['Edt_im'], t['nodes'], t['C'], t['ifact'], state._st, state._er, state._ei,
-            None, None, dyn_out, contact, modal_q, t['p_linear'], t['T_re'], t['T_im'], t['G'],
-            np.empty(nt), np.empty(nt), np.empty(nn), np.empty(nt[0]), np.empty(nt[0] + nn),
-            t['R'], np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nh),
-            np.empty(nh), np.empty(nh), np.empty((nn, nm)), np.empty((nn, nm)),
-            np.empty((nn + 1, nm)), np.empty((nn + 1, nm)), np.empty(nm), np.empty(nm)]
+        x = np.zeros(1)
+        self.kargs = kernel_args(model, state, x, x, dyn_out, contact, modal_q)
         self.block = np.zeros(4)      # duration, decay factor pinion, wheel; phase before
         self.out = np.zeros(5)        # d_p, d_w, last phase, last force, mean speed
         # cycle, contact-loss samples, resonance hit, resonance keys changed
@@ -725,15 +715,13 @@ class _FastPath:
         # per-argument type resolution (~2 us a block for ~70 arguments, measured).
         # advance_windows passes only these types (float64 C writable aligned inputs, new
         # result arrays, int window/cycle/harmonics, float band).
-        x = np.zeros(1)
-        self.kargs[27] = self.kargs[28] = x
         self.kernel = _kernel.compile(tuple(numba.typeof(a) for a in self.kargs))
         self.check = _check_block.compile(
             tuple(numba.typeof(a) for a in (x, x, self.st, self.block)))
         self.post = _advance_windows.compile(tuple(numba.typeof(a) for a in (
             self.ws, x, x, 1, np.zeros((1, _N_QUANTITIES, _N_STATS)),
             np.zeros(1, dtype=np.bool_), np.zeros(1, dtype=np.bool_), 0, 0.1, 1)))
-        self.kargs[27] = self.kargs[28] = None
+        self.kargs[TORQUE_ARG] = self.kargs[SPEED_ARG] = None
 
     def set_block(self, n, dt, fatigue):
         """Set the fatigue step constants for blocks of n samples (as ToothDamage.update)."""
@@ -746,8 +734,8 @@ class _FastPath:
     def run_kernel(self, torque, speed):
         """Run dynamics._kernel on the block (state arrays updated in place)."""
         ka = self.kargs
-        ka[27] = torque
-        ka[28] = speed
+        ka[TORQUE_ARG] = torque
+        ka[SPEED_ARG] = speed
         self.kernel(*ka)
 
 
