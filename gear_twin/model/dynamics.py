@@ -649,7 +649,7 @@ class DynamicsState:
     def modal_q(self):
         """Modal coordinates q (N,)."""
         t = self._model._tables
-        return self._ei * t['inv_omega_d'] if self._model.modal is not None else np.zeros(0)
+        return self._ei / t['omega_d'] if self._model.modal is not None else np.zeros(0)
 
     @property
     def modal_qd(self):
