@@ -731,6 +731,10 @@ def main():
         print(f'  in the input callbacks: {st["compute_s_per_s"] * 100:.1f} % of a core, of'
               f' which Twin.advance {st["core_s_per_s"] * 100:.1f} % (the node layer: the rest'
               ' plus the executor)', flush=True)
+        # At the node's cadence (a wake-up per window) the core costs about twice its hot time
+        # above: compare models and trees with bench/node_models.py, not across runs.
+        print(f'  Twin.advance_windows at this cadence: {st["core_s_per_s"] * 1e3:.1f} us per'
+              f' 1 ms window (hot, back to back: {win_us:.1f} us)', flush=True)
         # The machine is shared: CPU shares of one trial vary by a few points, so the figure
         # is the median of --cpu-trials twin processes (latencies of all of them pooled).
         trials = [cross_process(ctx, basis_file, opts.duration, env)
