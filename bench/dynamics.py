@@ -242,7 +242,8 @@ def pair_model_section(gearset, model, torque, speed, block, t_twin, duration):
     (2) the loaded-tooth-contact table of the gear set (tooth_contact.pair_table, analytic
     compliance, design relief) at the bench's speeds and at 800 rpm: its cost is set by the
     table cells a step crosses (each is a piece with its own modal quadrature); (3) the pair
-    kernel against solve_ivp on the ltca table (solve_pair_reference), 20 ms of the case.
+    kernel against solve_ivp on the ltca table (solve_pair_reference), 20 ms of the case, and
+    the reference's own error there (rtol 1e-10 against 1e-12).
     """
     from gear_twin.model.dynamics import with_pairs
     from gear_twin.model.geometry import pair_geometry
@@ -293,6 +294,18 @@ def pair_model_section(gearset, model, torque, speed, block, t_twin, duration):
     print(f'  vs solve_pair_reference (DOP853 rtol 1e-10, {n} steps, {t_ref:.1f} s CPU):'
           f' force {errs[0]:.1e}, pair forces {errs[1]:.1e}, modal q {errs[2]:.1e};'
           f' contact mismatches {int(np.count_nonzero(mine.contact != ref["contact"]))}')
+    # The reference's own error on this impacting case (rtol 1e-10 against 1e-12), and the
+    # kernel against the tighter one: what of pairs_rel_err is the reference's.
+    st = DynamicsState(ltca)
+    st.reset(torque=torque[i0], speed=speed[i0])
+    fine = solve_pair_reference(ltca, st, torque[i0:i0 + n], speed[i0:i0 + n], rtol=1e-12)
+    peak = np.max(np.abs(fine['force_dynamic']))
+    own = np.max(np.abs(ref['force_dynamic'] - fine['force_dynamic'])) / peak
+    tight = max(np.max(np.abs(mine.force_dynamic - fine['force_dynamic'])) / peak,
+                np.max(np.abs(mine.pair_force - fine['pair_force'])) / peak,
+                np.max(np.abs(mine.modal_q - fine['modal_q'])) / np.max(np.abs(fine['modal_q'])))
+    print(f'  reference accuracy: rtol 1e-10 vs rtol 1e-12 force {own:.2e}; the kernel vs rtol'
+          f' 1e-12 {tight:.2e} (force, pair forces, modal q)')
     return {'rtf_square': duration / t_sq, 'rtf_ltca': duration / t_l,
             'rtf_ltca_800': duration / t_l8, 'rel_err': float(max(errs))}
 
