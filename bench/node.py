@@ -274,15 +274,20 @@ def _drive_process(ctx, cmd, ns, duration, env, subscribe, what):
         c1, w1 = p.cpu_times(), time.monotonic()
         time.sleep(0.2)
     finally:
-        halt()
-        node.destroy_node()
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_twin_process(halt, node, proc)
     cpu = (c1.user + c1.system - c0.user - c0.system) / (w1 - w0)
     return np.array(probe.latency), cpu
+
+
+def stop_twin_process(halt, node, proc):
+    """Stop the probe's spinning (halt), destroy its node, then end the twin process."""
+    halt()
+    node.destroy_node()
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
 
 
 def start_to_output(ctx, basis_file, env, timeout=900.0):

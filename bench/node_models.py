@@ -158,13 +158,7 @@ def drive_twin_process(bn, ctx, cmd, tree, env, duration, rated):
         bn.pace(duration, 1000.0, send)
         main1, c1, w1, n1 = _main_thread(p), p.cpu_times(), time.monotonic(), probe.count
     finally:
-        halt()
-        node.destroy_node()
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        bn.stop_twin_process(halt, node, proc)
     wall = w1 - w0
     return ((c1.user + c1.system - c0.user - c0.system) / wall, (main1 - main0) / wall, n1 - n0)
 
