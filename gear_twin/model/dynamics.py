@@ -838,6 +838,20 @@ def _phi_functions(z, n):
     return out
 
 
+def _kink_series_terms(z, n_max):
+    """
+    Return n, the term count of the kink integral's Taylor series in z (at most n_max).
+
+    Terms z^d / d! / ((d + 1) (d + 2)) until the next is below 1e-17 e^z: the rows T[0..n]
+    of _build_tables and the per-bin counts tk_n of _build_pair_tables.
+    """
+    n_t, term = 1, 1.0
+    while term / ((n_t + 1.0) * (n_t + 2.0)) > 1e-17 * math.exp(z) and n_t < n_max:
+        term *= z / n_t
+        n_t += 1
+    return n_t
+
+
 def _build_tables(model):
     bp, levels = model.stiffness.staircase()
     m_e, c, dt = model.equivalent_mass, model.mesh_damping, model.dt
@@ -877,10 +891,7 @@ def _build_tables(model):
     # in closed form with the Taylor series of e^{lambda h y}; T[d] = (lambda dt)^d / d!.
     p_linear = ms.interpolation == 'linear' and ms.phase.size > 1
     zmax = min(float(np.max(np.abs(lam))) * dt, KINK_TAYLOR_LIMIT)
-    n_t, term = 1, 1.0
-    while term / ((n_t + 1.0) * (n_t + 2.0)) > 1e-17 * math.exp(zmax) and n_t < 200:
-        term *= zmax / n_t
-        n_t += 1
+    n_t = _kink_series_terms(zmax, 200)
     z = lam * dt
     powers = np.empty((n_t + 1, lam.size), complex)
     powers[0] = 1.0
@@ -972,12 +983,7 @@ def _build_pair_tables(model):
     zcap = min((float(np.max(np.abs(lam))) if nm else 0.0) * model.dt, KINK_TAYLOR_LIMIT)
     tk_n = np.empty(KINK_BINS, dtype=np.int64)
     for b in range(KINK_BINS):
-        z = zcap * (b + 1) / KINK_BINS
-        n_t, term = 1, 1.0
-        while term / ((n_t + 1.0) * (n_t + 2.0)) > 1e-17 * math.exp(z) and n_t < n_rows - 1:
-            term *= z / n_t
-            n_t += 1
-        tk_n[b] = min(n_t + 1, n_rows)
+        tk_n[b] = min(_kink_series_terms(zcap * (b + 1) / KINK_BINS, n_rows - 1) + 1, n_rows)
     tk2 = np.concatenate([model._tables['T_re'], model._tables['T_im']], axis=1)
     c = np.ascontiguousarray
     return {'cph': c(cph), 'k0t': c(k0), 'kst': c(k1), 'kqt': c(k2), 'r0t': c(r0),
