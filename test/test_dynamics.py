@@ -299,6 +299,48 @@ def test_many_modes_through_resonance_against_solve_ivp(gearset, interpolation):
     assert np.all(err < 1e-6), err
 
 
+def kernel_run(model, torque, speed, full_steps):
+    """Run the single-stiffness kernel once from rest at torque[0]: (out, contact, q, count)."""
+    from gear_twin.model.dynamics import _kernel, kernel_args
+    state = DynamicsState(model)
+    state.reset(torque=torque[0], speed=speed[0])
+    n = torque.size
+    out, contact, q = np.empty((7, n)), np.empty(n, dtype=np.int8), np.empty((n, model.n_modes))
+    args = kernel_args(model, state, torque, speed, out, contact, q, full_steps=full_steps)
+    _kernel(*args)
+    return out, contact, q, int(args[-1][0])
+
+
+@pytest.mark.parametrize('interpolation, phases', [('spline', 32), ('linear', 8)])
+def test_full_step_path_equals_the_general_loop(gearset, interpolation, phases):
+    # The kernel's full-step path (straight-line code for steps without a breakpoint, STE or
+    # 'linear' node inside) against the general loop alone, on a sweep through the mesh
+    # resonance with a small backlash (impacts on both flanks: steps on the drive flank, the
+    # back flank, separated and with events) and 22 modes: equal to rounding, and both paths
+    # taken. Spline: steps inside one participation interval and across its ends; linear: 8
+    # nodes, so that some steps cross none (a step crossing a node takes the general loop).
+    gs = gearset.with_model(backlash=2e-6, n_modes=22)
+    model = build_model(gs, modal=wide_modes(22, interpolation, phases))
+    n = 3000
+    t = np.arange(1, n + 1) * model.dt
+    speed = (5900.0 + 400.0 * t / t[-1]) * math.pi / 30
+    torque = 89.5 * (1.0 + 0.05 * np.sin(2 * np.pi * 30.0 * t))
+    out_f, contact_f, q_f, n_f = kernel_run(model, torque, speed, True)
+    out_g, contact_g, q_g, n_g = kernel_run(model, torque, speed, False)
+    assert n_g == 0
+    assert 0.3 * n < n_f < 0.95 * n, n_f        # and the general loop took the rest
+    assert all(np.count_nonzero(contact_g == c) > 100 for c in (-1, 0, 1))
+    np.testing.assert_array_equal(contact_f, contact_g)
+    force = out_g[5]
+    assert np.max(np.abs(out_f[5] - force)) < 1e-12 * np.max(np.abs(force))
+    assert np.max(np.abs(out_f[3] - out_g[3])) < 1e-12 * np.max(np.abs(out_g[3]))
+    assert np.max(np.abs(q_f - q_g)) < 1e-12 * np.max(np.abs(q_g))
+    # With an STE every step takes the general loop (the harmonics' particular solutions).
+    ste = build_model(gs.with_model(transmission_error=(2e-6, 0.5e-6)),
+                      modal=wide_modes(22, interpolation, phases))
+    assert kernel_run(ste, torque[:200], speed[:200], True)[3] == 0
+
+
 def test_low_load_dynamic_factor_is_one_and_flagged(gearset):
     model = build_model(gearset)
     block, _ = run(model, np.zeros(100), np.full(100, 80.0))

@@ -721,13 +721,15 @@ def advance(model, state, torque, speed):
 TORQUE_ARG, SPEED_ARG = 27, 28
 
 
-def kernel_args(model, state, torque, speed, out, contact, modal_q):
+def kernel_args(model, state, torque, speed, out, contact, modal_q, full_steps=True):
     """
     Return the single-stiffness kernel's argument list (the state's own arrays, fresh scratch).
 
     The kernel updates the state's arrays in place (time, phase, x, x', last samples, contact;
     eta real and imaginary parts). Every array is its own allocation: the kernel is compiled
-    with its array arguments marked noalias (jit_options.NoAliasCompiler).
+    with its array arguments marked noalias (jit_options.NoAliasCompiler). full_steps False
+    sends every step through the kernel's general loop (the full-step path off, for tests);
+    the last argument counts the steps the full-step path took (int64 (1,), added to).
     """
     t = model._tables
     nm = model.n_modes
@@ -746,7 +748,8 @@ def kernel_args(model, state, torque, speed, out, contact, modal_q):
             np.empty(nh), np.empty(nh), np.empty(nh),                 # xh_re, xh_im, omh
             np.empty((nn, nm)), np.empty((nn, nm)),                   # uu, bm
             np.empty((nn + 1, nm)), np.empty((nn + 1, nm)),           # pr, pi
-            np.empty(nm), np.empty(nm)]                               # zr, zi
+            np.empty(nm), np.empty(nm),                               # zr, zi
+            bool(full_steps), np.zeros(1, dtype=np.int64)]            # full-step path, count
     assert args[TORQUE_ARG] is torque and args[SPEED_ARG] is speed
     return args
 
@@ -1313,12 +1316,153 @@ def _k_monomials(cmat, uu, bm, h):
         b4r[i] = c04 * u0 + c14 * u1 + c24 * u2 + c34 * u3 + c44 * u4
 
 
+@_inline
+def _k_ramp_particular(fa, g1, k, c, dr):
+    """Return (px0, pxs): the particular solution px0 + pxs s of the ramp fa + g1 s in contact."""
+    return (fa + k * dr) / k - c * g1 / (k * k), g1 / k
+
+
+@_inline
+def _k_crossing(regime, d, backlash):
+    """
+    Return (new regime, bound) of a gap d: the regime d leaves its bounds into, or (regime, 0).
+
+    Bounds: drive contact d >= 0, back flank d <= -b, separated -b <= d <= 0 (b the backlash).
+    """
+    if regime == 1 and d < 0.0:
+        return 0, 0.0
+    if regime == -1 and d > -backlash:
+        return 0, -backlash
+    if regime == 0 and d > 0.0:
+        return 1, 0.0
+    if regime == 0 and d < -backlash:
+        return -1, -backlash
+    return regime, 0.0
+
+
+@_inline
+def _k_grazing(regime, backlash, d_prev, r_prev, dj, rj, ds_):
+    """
+    Return (near, is_min, bound): whether the gap may graze a bound between two nodes.
+
+    An extremum inside the node interval (the rate changes sign) towards a bound, whose cubic
+    Hermite estimate from the gap and rate at both nodes (ds_ apart) comes within GRAZE of
+    that bound: then it is refined exactly (the kernel's bisection on the rate).
+    """
+    is_min = r_prev < 0.0 < rj
+    is_max = r_prev > 0.0 > rj
+    if not ((is_min and regime != -1) or (is_max and regime != 1)):
+        return False, is_min, 0.0
+    m0 = r_prev * ds_
+    m1 = rj * ds_
+    qa = 6.0 * d_prev + 3.0 * m0 - 6.0 * dj + 3.0 * m1
+    qb = -6.0 * d_prev - 4.0 * m0 + 6.0 * dj - 2.0 * m1
+    qc = m0
+    tt = 0.5
+    if abs(qa) > 1e-300:
+        disc = max(qb * qb - 4.0 * qa * qc, 0.0)
+        r1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
+        r2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
+        tt = r1 if 0.0 <= r1 <= 1.0 else r2
+    elif qb != 0.0:
+        tt = -qc / qb
+    tt = min(max(tt, 0.0), 1.0)
+    ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * d_prev + (tt ** 3 - 2 * tt ** 2 + tt) * m0
+           + (-2 * tt ** 3 + 3 * tt ** 2) * dj + (tt ** 3 - tt ** 2) * m1)
+    if is_min:
+        bound = 0.0 if regime == 1 else -backlash
+        return ext < bound + GRAZE, True, bound
+    bound = 0.0 if regime == 0 else -backlash
+    return ext > bound - GRAZE, False, bound
+
+
+@_inline
+def _k_full_step_one(cr, ds0, fbar, svals, f0, f1, f2, f3, f4, p_linear, wr, wi, edr, edi,
+                     er, ei):
+    """
+    Modal update of a full step inside one participation interval (or 'linear': its line).
+
+    eta <- e^{lambda dt} eta + sum_j W_j u_j in one loop over the modes, u_j = F_j P(ds_j)
+    formed in registers; cr the interval's cubic coefficient rows (p_values[jj]).
+    """
+    c0 = cr[0]
+    c1 = cr[1]
+    c2 = cr[2]
+    c3 = cr[3]
+    d0 = ds0
+    d1 = ds0 + fbar * svals[1]
+    d2 = ds0 + fbar * svals[2]
+    d3 = ds0 + fbar * svals[3]
+    d4 = ds0 + fbar * svals[4]
+    w0r = wr[0]
+    w1r = wr[1]
+    w2r = wr[2]
+    w3r = wr[3]
+    w4r = wr[4]
+    w0i = wi[0]
+    w1i = wi[1]
+    w2i = wi[2]
+    w3i = wi[3]
+    w4i = wi[4]
+    for i in range(er.size):
+        a1 = c2[i]
+        a0 = c3[i]
+        if p_linear:
+            u0 = f0 * (a1 * d0 + a0)
+            u1 = f1 * (a1 * d1 + a0)
+            u2 = f2 * (a1 * d2 + a0)
+            u3 = f3 * (a1 * d3 + a0)
+            u4 = f4 * (a1 * d4 + a0)
+        else:
+            a3 = c0[i]
+            a2 = c1[i]
+            u0 = f0 * (((a3 * d0 + a2) * d0 + a1) * d0 + a0)
+            u1 = f1 * (((a3 * d1 + a2) * d1 + a1) * d1 + a0)
+            u2 = f2 * (((a3 * d2 + a2) * d2 + a1) * d2 + a0)
+            u3 = f3 * (((a3 * d3 + a2) * d3 + a1) * d3 + a0)
+            u4 = f4 * (((a3 * d4 + a2) * d4 + a1) * d4 + a0)
+        ar = edr[i] * er[i] - edi[i] * ei[i]
+        ai = edr[i] * ei[i] + edi[i] * er[i]
+        ar += w0r[i] * u0 + w1r[i] * u1 + w2r[i] * u2 + w3r[i] * u3 + w4r[i] * u4
+        ai += w0i[i] * u0 + w1i[i] * u1 + w2i[i] * u2 + w3i[i] * u3 + w4i[i] * u4
+        er[i] = ar if abs(ar) >= TINY else 0.0
+        ei[i] = ai if abs(ai) >= TINY else 0.0
+
+
+@_inline
+def _k_full_step_nodes(p_values, p_phase, p_inv, jj0, ds0, pa, fbar, svals, f0, f1, f2, f3,
+                       f4, wr, wi, edr, edi, er, ei):
+    """Modal update of a full step across interval ends: each node's own interval and offset."""
+    n_p = p_phase.size
+    j1, d1 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[1])
+    j2, d2 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[2])
+    j3, d3 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[3])
+    j4, d4 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[4])
+    p0 = p_values[jj0]
+    p1 = p_values[j1]
+    p2 = p_values[j2]
+    p3 = p_values[j3]
+    p4 = p_values[j4]
+    for i in range(er.size):
+        u0 = f0 * (((p0[0, i] * ds0 + p0[1, i]) * ds0 + p0[2, i]) * ds0 + p0[3, i])
+        u1 = f1 * (((p1[0, i] * d1 + p1[1, i]) * d1 + p1[2, i]) * d1 + p1[3, i])
+        u2 = f2 * (((p2[0, i] * d2 + p2[1, i]) * d2 + p2[2, i]) * d2 + p2[3, i])
+        u3 = f3 * (((p3[0, i] * d3 + p3[1, i]) * d3 + p3[2, i]) * d3 + p3[3, i])
+        u4 = f4 * (((p4[0, i] * d4 + p4[1, i]) * d4 + p4[2, i]) * d4 + p4[3, i])
+        ar = edr[i] * er[i] - edi[i] * ei[i]
+        ai = edr[i] * ei[i] + edi[i] * er[i]
+        ar += wr[0, i] * u0 + wr[1, i] * u1 + wr[2, i] * u2 + wr[3, i] * u3 + wr[4, i] * u4
+        ai += wi[0, i] * u0 + wi[1, i] * u1 + wi[2, i] * u2 + wi[3, i] * u3 + wi[4, i] * u4
+        er[i] = ar if abs(ar) >= TINY else 0.0
+        ei[i] = ai if abs(ai) >= TINY else 0.0
+
+
 @_kernel_jit
 def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi,
             lam_re, lam_im, inv_omega_d, p_phase, p_inv, p_values, wr, wi, edr, edi, nodes, cmat,
             ifact, st, er, ei, torque, speed, out, contact_out, modal_q,
             p_linear, tp_re, tp_im, gmat, tz_re, tz_im, gco, wd, ypw, rcoef,
-            xs, vs, fd, svals, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi):
+            xs, vs, fd, svals, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi, full_steps, n_full):
     n_steps = torque.size
     n_lev = levels.size
     nn = NN
@@ -1361,6 +1505,77 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 regime = -1
             elif (regime == 1 and d0 < -gap_tol) or (regime == -1 and d0 > gap_tol - backlash):
                 regime = 0
+        if full_steps and nh == 0:
+            # Full-step path: a step with no stiffness breakpoint inside, no STE and no node of
+            # a 'linear' participation crossed (most steps) in straight-line code: the mesh
+            # state at the nodes from the tabulated e^{A s}, the event scan, the modal update
+            # with the full-step weights. A gap that leaves its bounds at a node or may graze
+            # one between nodes leaves everything as it was for the general loop below, which
+            # locates the event (the same formulas: the two paths agree to rounding).
+            tau_bp = 1e300
+            if n_lev > 1 and fbar > 0.0:
+                nxt = bp[lev + 1] if lev + 1 < n_lev else 1.0
+                tau_bp = (base + nxt - phi0) / fbar
+            jj0, ds0 = _k_interval(p_phase, p_inv, n_p, phi0)
+            span_ok = True
+            if p_linear and nm > 0:
+                span_ok = p_phase[jj0 + 1] - p_phase[jj0] - ds0 >= fbar * dt
+            if tau_bp >= dt and span_ok:
+                k = levels[lev]
+                dr = -backlash if regime == -1 else 0.0
+                px0 = 0.0
+                pxs = 0.0
+                hx = 0.0
+                hv = 0.0
+                if regime != 0:
+                    px0, pxs = _k_ramp_particular(f_prev, g1, k, c, dr)
+                    hx = x - px0
+                    hv = v - pxs
+                    if abs(hx) < TINY:
+                        hx = 0.0
+                    if abs(hv) < TINY:
+                        hv = 0.0
+                xs[0] = x
+                vs[0] = v
+                svals[0] = 0.0
+                for j in range(1, nn):
+                    s = nodes[j] * dt
+                    svals[j] = s
+                    xs[j], vs[j] = _k_eval(s, regime, m, x, v, f_prev, g1, hx, hv, px0, pxs,
+                                           etab[lev, j, 0], etab[lev, j, 1], etab[lev, j, 2],
+                                           etab[lev, j, 3])
+                ok = True
+                if use_bl:
+                    for j in range(1, nn):
+                        nr_, _ = _k_crossing(regime, xs[j], backlash)
+                        near, _, _ = _k_grazing(regime, backlash, xs[j - 1], vs[j - 1], xs[j],
+                                                vs[j], svals[j] - svals[j - 1])
+                        if nr_ != regime or near:
+                            ok = False
+                            break
+                if ok:
+                    if nm > 0:
+                        for j in range(nn):
+                            fd[j] = k * (xs[j] - dr) + c * vs[j] if regime != 0 else 0.0
+                        if regime == 0:
+                            # Separated: no modal force, the free decay only.
+                            for i in range(nm):
+                                ar = edr[i] * er[i] - edi[i] * ei[i]
+                                ai = edr[i] * ei[i] + edi[i] * er[i]
+                                er[i] = ar if abs(ar) >= TINY else 0.0
+                                ei[i] = ai if abs(ai) >= TINY else 0.0
+                        elif p_linear or ds0 + fbar * dt < p_phase[jj0 + 1] - p_phase[jj0]:
+                            _k_full_step_one(p_values[jj0], ds0, fbar, svals, fd[0], fd[1],
+                                             fd[2], fd[3], fd[4], p_linear, wr, wi, edr, edi,
+                                             er, ei)
+                        else:
+                            _k_full_step_nodes(p_values, p_phase, p_inv, jj0, ds0, phi0, fbar,
+                                               svals, fd[0], fd[1], fd[2], fd[3], fd[4], wr, wi,
+                                               edr, edi, er, ei)
+                    x = xs[nn - 1]
+                    v = vs[nn - 1]
+                    tau = dt
+                    n_full[0] += 1
         while tau < dt:
             tau_bp = 1e300
             if n_lev > 1 and fbar > 0.0:
@@ -1387,8 +1602,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
             px0 = 0.0
             pxs = 0.0
             if regime != 0:
-                pxs = g1 / k
-                px0 = (fa + k * dr) / k - c * g1 / (k * k)
+                px0, pxs = _k_ramp_particular(fa, g1, k, c, dr)
                 sx0 = px0
                 sv0 = pxs
                 for hh in range(nh):
@@ -1460,73 +1674,43 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                     if nh > 0:
                         dj -= _k_ste(ste_a, ste_psi, pa, fbar, svals[j], False)
                         rj -= _k_ste(ste_a, ste_psi, pa, fbar, svals[j], True)
-                    if regime == 1 and dj < 0.0:
-                        jv, thr, new_regime = j, 0.0, 0
-                    elif regime == -1 and dj > -backlash:
-                        jv, thr, new_regime = j, -backlash, 0
-                    elif regime == 0 and dj > 0.0:
-                        jv, thr, new_regime = j, 0.0, 1
-                    elif regime == 0 and dj < -backlash:
-                        jv, thr, new_regime = j, -backlash, -1
+                    nr_, thr_ = _k_crossing(regime, dj, backlash)
+                    if nr_ != regime:
+                        jv, thr, new_regime = j, thr_, nr_
                     if jv >= 0:
                         lo = svals[j - 1]
                         hi = svals[j]
                         break
                     # Grazing: an extremum inside (svals[j-1], svals[j]) towards a bound.
-                    is_min = r_prev < 0.0 < rj
-                    is_max = r_prev > 0.0 > rj
-                    if (is_min and regime != -1) or (is_max and regime != 1):
-                        ds_ = svals[j] - svals[j - 1]
-                        m0 = r_prev * ds_
-                        m1 = rj * ds_
-                        qa = 6.0 * d_prev + 3.0 * m0 - 6.0 * dj + 3.0 * m1
-                        qb = -6.0 * d_prev - 4.0 * m0 + 6.0 * dj - 2.0 * m1
-                        qc = m0
-                        tt = 0.5
-                        if abs(qa) > 1e-300:
-                            disc = max(qb * qb - 4.0 * qa * qc, 0.0)
-                            r1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
-                            r2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
-                            tt = r1 if 0.0 <= r1 <= 1.0 else r2
-                        elif qb != 0.0:
-                            tt = -qc / qb
-                        tt = min(max(tt, 0.0), 1.0)
-                        ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * d_prev
-                               + (tt ** 3 - 2 * tt ** 2 + tt) * m0
-                               + (-2 * tt ** 3 + 3 * tt ** 2) * dj + (tt ** 3 - tt ** 2) * m1)
-                        if is_min:
-                            bound = 0.0 if regime == 1 else -backlash
-                            near = ext < bound + GRAZE
-                        else:
-                            bound = 0.0 if regime == 0 else -backlash
-                            near = ext > bound - GRAZE
-                        if near:
-                            a_lo = svals[j - 1]
-                            a_hi = svals[j]
-                            for it in range(60):
-                                sm = 0.5 * (a_lo + a_hi)
-                                gx, gv = _k_gap(sm, regime, ex, m, x, v, fa, g1, hx, hv, px0,
-                                                pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
-                                                ste_psi, pa, fbar)
-                                if (gv < 0.0) == is_min:
-                                    a_lo = sm
-                                else:
-                                    a_hi = sm
-                                if a_hi - a_lo <= 1e-15 * dt:
-                                    break
-                            gx, gv = _k_gap(a_lo, regime, ex, m, x, v, fa, g1, hx, hv, px0,
+                    near, is_min, bound = _k_grazing(regime, backlash, d_prev, r_prev, dj, rj,
+                                                     svals[j] - svals[j - 1])
+                    if near:
+                        a_lo = svals[j - 1]
+                        a_hi = svals[j]
+                        for it in range(60):
+                            sm = 0.5 * (a_lo + a_hi)
+                            gx, gv = _k_gap(sm, regime, ex, m, x, v, fa, g1, hx, hv, px0,
                                             pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
                                             ste_psi, pa, fbar)
-                            if is_min and gx < bound:
-                                jv, thr = j, bound
-                                new_regime = 0 if regime == 1 else -1
-                            elif is_max and gx > bound:
-                                jv, thr = j, bound
-                                new_regime = 1 if regime == 0 else 0
-                            if jv >= 0:
-                                lo = svals[j - 1]
-                                hi = a_lo
+                            if (gv < 0.0) == is_min:
+                                a_lo = sm
+                            else:
+                                a_hi = sm
+                            if a_hi - a_lo <= 1e-15 * dt:
                                 break
+                        gx, gv = _k_gap(a_lo, regime, ex, m, x, v, fa, g1, hx, hv, px0,
+                                        pxs, xh_re[:nh], xh_im[:nh], omh[:nh], ste_a,
+                                        ste_psi, pa, fbar)
+                        if is_min and gx < bound:
+                            jv, thr = j, bound
+                            new_regime = 0 if regime == 1 else -1
+                        elif not is_min and gx > bound:
+                            jv, thr = j, bound
+                            new_regime = 1 if regime == 0 else 0
+                        if jv >= 0:
+                            lo = svals[j - 1]
+                            hi = a_lo
+                            break
                     d_prev = dj
                     r_prev = rj
                 if jv < 0:
@@ -1574,89 +1758,12 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 jj0, ds0 = _k_interval(p_phase, p_inv, n_p, pa)
                 one = p_linear or ds0 + fbar * h < p_phase[jj0 + 1] - p_phase[jj0]
                 if fast and not one:
-                    # Full step across interval ends: each node's own interval and offset.
-                    j1, d1 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[1])
-                    j2, d2 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[2])
-                    j3, d3 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[3])
-                    j4, d4 = _k_interval(p_phase, p_inv, n_p, pa + fbar * svals[4])
-                    f0 = fd[0]
-                    f1 = fd[1]
-                    f2 = fd[2]
-                    f3 = fd[3]
-                    f4 = fd[4]
-                    p0 = p_values[jj0]
-                    p1 = p_values[j1]
-                    p2 = p_values[j2]
-                    p3 = p_values[j3]
-                    p4 = p_values[j4]
-                    for i in range(nm):
-                        u0 = f0 * (((p0[0, i] * ds0 + p0[1, i]) * ds0 + p0[2, i]) * ds0
-                                   + p0[3, i])
-                        u1 = f1 * (((p1[0, i] * d1 + p1[1, i]) * d1 + p1[2, i]) * d1 + p1[3, i])
-                        u2 = f2 * (((p2[0, i] * d2 + p2[1, i]) * d2 + p2[2, i]) * d2 + p2[3, i])
-                        u3 = f3 * (((p3[0, i] * d3 + p3[1, i]) * d3 + p3[2, i]) * d3 + p3[3, i])
-                        u4 = f4 * (((p4[0, i] * d4 + p4[1, i]) * d4 + p4[2, i]) * d4 + p4[3, i])
-                        ar = edr[i] * er[i] - edi[i] * ei[i]
-                        ai = edr[i] * ei[i] + edi[i] * er[i]
-                        ar += wr[0, i] * u0 + wr[1, i] * u1 + wr[2, i] * u2 + wr[3, i] * u3 \
-                            + wr[4, i] * u4
-                        ai += wi[0, i] * u0 + wi[1, i] * u1 + wi[2, i] * u2 + wi[3, i] * u3 \
-                            + wi[4, i] * u4
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                    _k_full_step_nodes(p_values, p_phase, p_inv, jj0, ds0, pa, fbar, svals,
+                                       fd[0], fd[1], fd[2], fd[3], fd[4], wr, wi, edr, edi,
+                                       er, ei)
                 if fast and one:
-                    # Full step inside one interval (or 'linear': its line continued):
-                    # eta <- e^{lambda dt} eta + sum_j W_j u_j in one loop over the modes,
-                    # u_j = F_j P(ds_j) formed in registers.
-                    c0 = p_values[jj0, 0]
-                    c1 = p_values[jj0, 1]
-                    c2 = p_values[jj0, 2]
-                    c3 = p_values[jj0, 3]
-                    f0 = fd[0]
-                    f1 = fd[1]
-                    f2 = fd[2]
-                    f3 = fd[3]
-                    f4 = fd[4]
-                    d0 = ds0
-                    d1 = ds0 + fbar * svals[1]
-                    d2 = ds0 + fbar * svals[2]
-                    d3 = ds0 + fbar * svals[3]
-                    d4 = ds0 + fbar * svals[4]
-                    w0r = wr[0]
-                    w1r = wr[1]
-                    w2r = wr[2]
-                    w3r = wr[3]
-                    w4r = wr[4]
-                    w0i = wi[0]
-                    w1i = wi[1]
-                    w2i = wi[2]
-                    w3i = wi[3]
-                    w4i = wi[4]
-                    for i in range(nm):
-                        a1 = c2[i]
-                        a0 = c3[i]
-                        if p_linear:
-                            u0 = f0 * (a1 * d0 + a0)
-                            u1 = f1 * (a1 * d1 + a0)
-                            u2 = f2 * (a1 * d2 + a0)
-                            u3 = f3 * (a1 * d3 + a0)
-                            u4 = f4 * (a1 * d4 + a0)
-                        else:
-                            a3 = c0[i]
-                            a2 = c1[i]
-                            u0 = f0 * (((a3 * d0 + a2) * d0 + a1) * d0 + a0)
-                            u1 = f1 * (((a3 * d1 + a2) * d1 + a1) * d1 + a0)
-                            u2 = f2 * (((a3 * d2 + a2) * d2 + a1) * d2 + a0)
-                            u3 = f3 * (((a3 * d3 + a2) * d3 + a1) * d3 + a0)
-                            u4 = f4 * (((a3 * d4 + a2) * d4 + a1) * d4 + a0)
-                        ar = edr[i] * er[i] - edi[i] * ei[i]
-                        ai = edr[i] * ei[i] + edi[i] * er[i]
-                        ar += w0r[i] * u0 + w1r[i] * u1 + w2r[i] * u2 + w3r[i] * u3 \
-                            + w4r[i] * u4
-                        ai += w0i[i] * u0 + w1i[i] * u1 + w2i[i] * u2 + w3i[i] * u3 \
-                            + w4i[i] * u4
-                        er[i] = ar if abs(ar) >= TINY else 0.0
-                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                    _k_full_step_one(p_values[jj0], ds0, fbar, svals, fd[0], fd[1], fd[2], fd[3],
+                                     fd[4], p_linear, wr, wi, edr, edi, er, ei)
                 for j in range(nn if not fast else 0):
                     f = fd[j]
                     if p_linear or j == 0:
