@@ -43,7 +43,13 @@ piece, the slope change kappa times int e^{lambda (h - s)} (s - s_k) F(s) ds in 
 (Taylor series of the exponential with precomputed (lambda dt)^d / d!, or the exact upward
 recurrence for |lambda (h - s_k)| > 2), so steps and steep sections of P cost one such term per
 node and no accuracy (measured against solve_ivp cut at the nodes: 1e-9).
-Everything runs in one numba kernel per block; there is no per-sample Python.
+Everything runs in one numba kernel per block; there is no per-sample Python. A step with no
+stiffness breakpoint, STE or 'linear' participation node inside it (most steps) takes a
+full-step path in straight-line code: the mesh state at the nodes from the tabulated e^{A s}, the
+event scan, the modal update with the precomputed full-step weights; a gap that leaves its bounds
+at a node, or may graze one between nodes, sends the step to the general loop, which locates the
+event. The two give the same result to rounding (test_dynamics); with the full-step path the
+kernel takes ~0.8x the time with 20 modes (bench/dynamics.py, README).
 
 Approximations (everything else is exact to rounding): a tabulated ('linear') stiffness curve is
 integrated as its adaptive staircase (StiffnessCurve.staircase: cell means, level within
