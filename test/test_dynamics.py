@@ -299,6 +299,27 @@ def test_many_modes_through_resonance_against_solve_ivp(gearset, interpolation):
     assert np.all(err < 1e-6), err
 
 
+@pytest.mark.parametrize('k, c, m, h', [(4.15e8, 1660.0, 0.668, 13.7e-6),
+                                         (1.0e4, 1660.0, 0.668, 13.7e-6),
+                                         (0.0, 1660.0, 0.668, 13.7e-6),
+                                         (0.5, 1.0, 0.5, 0.3)])
+def test_piece_node_exponentials_equal_scipy_expm(k, c, m, h):
+    # _k_expm_nodes (e^{A s} at a piece's inner Lobatto nodes by the addition theorems) against
+    # scipy's expm: under-damped (the mesh in contact, c and m of the paper's pair),
+    # over-damped (a soft spring), k = 0 (cosh and sinh of the damping alone) and critically
+    # damped (b^2 = k/m - (c/2m)^2 exactly 0: the closed form's third branch).
+    from gear_twin.model.dynamics import _k_expm_nodes, _k_expm_params, LOBATTO
+    a, b2, b = _k_expm_params.py_func(k, c, m)
+    assert (b2 == 0.0) == (k == 0.5)
+    en = np.full((5, 4), np.nan)
+    _k_expm_nodes.py_func(a, b2, b, k / m, h, en)
+    big = np.array([[0.0, 1.0], [-k / m, -c / m]])
+    for j in range(1, 5):
+        ref = expm(big * LOBATTO[j] * h)
+        np.testing.assert_allclose(en[j].reshape(2, 2), ref, rtol=0,
+                                   atol=1e-14 * np.max(np.abs(ref)))
+
+
 def kernel_run(model, torque, speed, full_steps):
     """Run the single-stiffness kernel once from rest at torque[0]: (out, contact, q, count)."""
     from gear_twin.model.dynamics import _kernel, kernel_args

@@ -78,7 +78,8 @@ import numba
 import numpy as np
 
 # Gauss-Lobatto nodes on [0, 1] (5 points): the modal force is a degree-4 polynomial per piece.
-LOBATTO = np.array([0.0, 0.5 - math.sqrt(21.0) / 14.0, 0.5, 0.5 + math.sqrt(21.0) / 14.0, 1.0])
+LOBATTO_HALF_GAP = math.sqrt(21.0) / 14.0
+LOBATTO = np.array([0.0, 0.5 - LOBATTO_HALF_GAP, 0.5, 0.5 + LOBATTO_HALF_GAP, 1.0])
 NN = 5                        # number of nodes, a compile-time constant of the kernel
 GRAZE = 1e-9                  # m: gap extrema this close to a bound are checked exactly
 TINY = 1e-200                 # transients below this are flushed to zero (no subnormals)
@@ -754,7 +755,7 @@ def kernel_args(model, state, torque, speed, out, contact, modal_q, full_steps=T
             np.empty(nh), np.empty(nh), np.empty(nh),                 # xh_re, xh_im, omh
             np.empty((nn, nm)), np.empty((nn, nm)),                   # uu, bm
             np.empty((nn + 1, nm)), np.empty((nn + 1, nm)),           # pr, pi
-            np.empty(nm), np.empty(nm),                               # zr, zi
+            np.empty(nm), np.empty(nm), np.empty((nn, 4)),            # zr, zi, epc
             bool(full_steps), np.zeros(1, dtype=np.int64)]            # full-step path, count
     assert args[TORQUE_ARG] is torque and args[SPEED_ARG] is speed
     return args
@@ -1195,6 +1196,55 @@ def _k_expm_at(a, b2, b, km, s):
 
 
 @_inline
+def _k_expm_fill(en, j, ea, cs, sn, a, km):
+    """en[j] = e^{A s} from e^{a s}, C(b s) and S(b s) / b (as _k_expm_at)."""
+    en[j, 0] = ea * (cs - a * sn)
+    en[j, 1] = ea * sn
+    en[j, 2] = -ea * km * sn
+    en[j, 3] = ea * (cs + a * sn)
+
+
+@_inline
+def _k_expm_nodes(a, b2, b, km, h, en):
+    """
+    e^{A s} at the inner Lobatto nodes s = (1/2 -+ g) h, h / 2 and h of a piece into en[1..4].
+
+    From e^{a s}, C(b s) and S(b s) (cos and sin, or cosh and sinh) at s = h / 2 and g h
+    (LOBATTO_HALF_GAP) by the addition theorems: two exponentials and two sine-cosine pairs
+    instead of four each (the transcendental calls of a piece's nodes halved).
+    """
+    if b2 == 0.0:
+        for j in range(1, NN):
+            e11, e12, e21, e22 = _k_expm_at(a, b2, b, km, LOBATTO[j] * h)
+            en[j, 0] = e11
+            en[j, 1] = e12
+            en[j, 2] = e21
+            en[j, 3] = e22
+        return
+    s1 = 0.5 * h
+    s2 = LOBATTO_HALF_GAP * h
+    if b2 > 0.0:
+        c1 = math.cos(b * s1)
+        n1 = math.sin(b * s1)
+        c2 = math.cos(b * s2)
+        n2 = math.sin(b * s2)
+        sg = -1.0
+    else:
+        c1 = math.cosh(b * s1)
+        n1 = math.sinh(b * s1)
+        c2 = math.cosh(b * s2)
+        n2 = math.sinh(b * s2)
+        sg = 1.0
+    x1 = math.exp(a * s1)
+    x2 = math.exp(a * s2)
+    ib = 1.0 / b
+    _k_expm_fill(en, 1, x1 / x2, c1 * c2 - sg * n1 * n2, (n1 * c2 - c1 * n2) * ib, a, km)
+    _k_expm_fill(en, 2, x1, c1, n1 * ib, a, km)
+    _k_expm_fill(en, 3, x1 * x2, c1 * c2 + sg * n1 * n2, (n1 * c2 + c1 * n2) * ib, a, km)
+    _k_expm_fill(en, 4, x1 * x1, c1 * c1 + sg * n1 * n1, 2.0 * n1 * c1 * ib, a, km)
+
+
+@_inline
 def _k_expm(k, c, m, s):
     """Closed-form e^{A s} of A = [[0, 1], [-k/m, -c/m]] as (e11, e12, e21, e22)."""
     a, b2, b = _k_expm_params(k, c, m)
@@ -1468,7 +1518,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
             lam_re, lam_im, inv_omega_d, p_phase, p_inv, p_values, wr, wi, edr, edi, nodes, cmat,
             ifact, st, er, ei, torque, speed, out, contact_out, modal_q,
             p_linear, tp_re, tp_im, gmat, tz_re, tz_im, gco, wd, ypw, rcoef,
-            xs, vs, fd, svals, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi, full_steps, n_full):
+            xs, vs, fd, svals, xh_re, xh_im, omh, uu, bm, pr, pi, zr, zi, epc, full_steps, n_full):
     n_steps = torque.size
     n_lev = levels.size
     nn = NN
@@ -1636,6 +1686,8 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 xs[0] = x
                 vs[0] = v
                 svals[0] = 0.0
+                if regime != 0 and not fast:
+                    _k_expm_nodes(ea_, eb2_, eb_, k / m, h, epc)
                 for j in range(1, nn):
                     s = nodes[j] * h
                     svals[j] = s
@@ -1646,7 +1698,10 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             e21 = etab[lev, j, 2]
                             e22 = etab[lev, j, 3]
                         else:
-                            e11, e12, e21, e22 = _k_expm_at(ea_, eb2_, eb_, k / m, s)
+                            e11 = epc[j, 0]
+                            e12 = epc[j, 1]
+                            e21 = epc[j, 2]
+                            e22 = epc[j, 3]
                     else:
                         e11 = e12 = e21 = e22 = 0.0
                     xj, vj = _k_eval(s, regime, m, x, v, fa, g1, hx, hv, px0, pxs,
