@@ -300,9 +300,9 @@ def test_many_modes_through_resonance_against_solve_ivp(gearset, interpolation):
 
 
 @pytest.mark.parametrize('k, c, m, h', [(4.15e8, 1660.0, 0.668, 13.7e-6),
-                                         (1.0e4, 1660.0, 0.668, 13.7e-6),
-                                         (0.0, 1660.0, 0.668, 13.7e-6),
-                                         (0.5, 1.0, 0.5, 0.3)])
+                                        (1.0e4, 1660.0, 0.668, 13.7e-6),
+                                        (0.0, 1660.0, 0.668, 13.7e-6),
+                                        (0.5, 1.0, 0.5, 0.3)])
 def test_piece_node_exponentials_equal_scipy_expm(k, c, m, h):
     # _k_expm_nodes (e^{A s} at a piece's inner Lobatto nodes by the addition theorems) against
     # scipy's expm: under-damped (the mesh in contact, c and m of the paper's pair),
