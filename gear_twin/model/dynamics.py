@@ -68,8 +68,8 @@ from gear_twin.model.geometry import pair_geometry
 from gear_twin.model.jit_options import FASTMATH, NoAliasCompiler
 from gear_twin.model.mesh_stiffness import (iso_mesh_stiffness, mesh_stiffness_curve,
                                             StiffnessCurve, transmission_error, TransmissionError)
-from gear_twin.model.pair_kernel import (_modal_piece_upward, HCAP_OMEGA, KINK_BINS,
-                                         kink_integral_closed, KINK_TAYLOR_LIMIT,
+from gear_twin.model.pair_kernel import (_modal_piece_upward, HCAP_OMEGA, hermite_extremum,
+                                         KINK_BINS, kink_integral_closed, KINK_TAYLOR_LIMIT,
                                          modal_taylor_update, NT_MAX, pair_kernel,
                                          PIECE_TAYLOR_TERMS, TQ_BINS)
 from gear_twin.model.pairs import PairTable
@@ -1409,22 +1409,7 @@ def _k_grazing(regime, backlash, d_prev, r_prev, dj, rj, ds_):
     is_max = r_prev > 0.0 > rj
     if not ((is_min and regime != -1) or (is_max and regime != 1)):
         return False, is_min, 0.0
-    m0 = r_prev * ds_
-    m1 = rj * ds_
-    qa = 6.0 * d_prev + 3.0 * m0 - 6.0 * dj + 3.0 * m1
-    qb = -6.0 * d_prev - 4.0 * m0 + 6.0 * dj - 2.0 * m1
-    qc = m0
-    tt = 0.5
-    if abs(qa) > 1e-300:
-        disc = max(qb * qb - 4.0 * qa * qc, 0.0)
-        r1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
-        r2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
-        tt = r1 if 0.0 <= r1 <= 1.0 else r2
-    elif qb != 0.0:
-        tt = -qc / qb
-    tt = min(max(tt, 0.0), 1.0)
-    ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * d_prev + (tt ** 3 - 2 * tt ** 2 + tt) * m0
-           + (-2 * tt ** 3 + 3 * tt ** 2) * dj + (tt ** 3 - tt ** 2) * m1)
+    ext = hermite_extremum(d_prev, r_prev, dj, rj, ds_)
     if is_min:
         bound = 0.0 if regime == 1 else -backlash
         return ext < bound + GRAZE, True, bound

@@ -90,6 +90,32 @@ _inline = numba.njit(cache=True, nogil=True, fastmath=FASTMATH, error_model='num
 
 
 @_inline
+def hermite_extremum(ga_, gra, gb_, grb, ds_):
+    """
+    Extremum of the cubic Hermite interpolant of a gap between two nodes ds_ apart.
+
+    From the gap and its rate at both ends (ga_, gra and gb_, grb): the estimate the kernels'
+    grazing scans compare with GRAZE before refining an extremum exactly (both kernels).
+    """
+    m0 = gra * ds_
+    m1 = grb * ds_
+    qa = 6.0 * ga_ + 3.0 * m0 - 6.0 * gb_ + 3.0 * m1
+    qb = -6.0 * ga_ - 4.0 * m0 + 6.0 * gb_ - 2.0 * m1
+    qc = m0
+    tt = 0.5
+    if abs(qa) > 1e-300:
+        disc = max(qb * qb - 4.0 * qa * qc, 0.0)
+        q1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
+        q2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
+        tt = q1 if 0.0 <= q1 <= 1.0 else q2
+    elif qb != 0.0:
+        tt = -qc / qb
+    tt = min(max(tt, 0.0), 1.0)
+    return ((2 * tt ** 3 - 3 * tt ** 2 + 1) * ga_ + (tt ** 3 - 2 * tt ** 2 + tt) * m0
+            + (-2 * tt ** 3 + 3 * tt ** 2) * gb_ + (tt ** 3 - tt ** 2) * m1)
+
+
+@_inline
 def _cell(cph, n_cells, guess, ph):
     """Index of the cell holding phase ph: forward from guess, else by bisection."""
     if 0 <= guess < n_cells and cph[guess] <= ph:
@@ -539,25 +565,7 @@ def _first_event(act, ra, rb, rc, gscan, gcand, svals, nj, ta, nt, hser, ste_a, 
                     towards = (gra < 0.0 < grb) if inside else (gra > 0.0 > grb)
                     if not towards:
                         continue
-                    ds_ = s_hi - s_lo
-                    m0 = gra * ds_
-                    m1 = grb * ds_
-                    qa = 6.0 * ga_ + 3.0 * m0 - 6.0 * gb_ + 3.0 * m1
-                    qb = -6.0 * ga_ - 4.0 * m0 + 6.0 * gb_ - 2.0 * m1
-                    qc = m0
-                    tt = 0.5
-                    if abs(qa) > 1e-300:
-                        disc = max(qb * qb - 4.0 * qa * qc, 0.0)
-                        q1 = (-qb + math.sqrt(disc)) / (2.0 * qa)
-                        q2 = (-qb - math.sqrt(disc)) / (2.0 * qa)
-                        tt = q1 if 0.0 <= q1 <= 1.0 else q2
-                    elif qb != 0.0:
-                        tt = -qc / qb
-                    tt = min(max(tt, 0.0), 1.0)
-                    ext = ((2 * tt ** 3 - 3 * tt ** 2 + 1) * ga_
-                           + (tt ** 3 - 2 * tt ** 2 + tt) * m0
-                           + (-2 * tt ** 3 + 3 * tt ** 2) * gb_
-                           + (tt ** 3 - tt ** 2) * m1)
+                    ext = hermite_extremum(ga_, gra, gb_, grb, s_hi - s_lo)
                     if (ext > GRAZE) if inside else (ext < -GRAZE):
                         continue
                     # Refine the extremum by bisection on the gap rate.
