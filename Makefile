@@ -15,7 +15,7 @@ KERNELS := $(VENV)/.kernels-compiled
 setup: $(STAMP) $(KERNELS)
 
 $(KERNELS): $(STAMP) $(wildcard gear_twin/*.py gear_twin/*/*.py)
-	@echo "== compiling the twin's numba kernels once (about 45 s on 2 cores; cached in gear_twin/*/__pycache__)"
+	@echo "== compiling the twin's numba kernels once (about 60 s on 2 cores; cached in gear_twin/*/__pycache__)"
 	$(VENV)/bin/gear_twin_node --compile-only
 	@touch $@
 

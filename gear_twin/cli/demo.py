@@ -23,6 +23,7 @@ import time
 
 from gear_twin.model.params import ConfigError, load_gearset
 from gear_twin.model.resources import default_gearset_path
+from gear_twin.twin.kernels import TYPICAL_COLD_S
 import numpy as np
 
 #: The paper's first four eigenfrequencies (Hz), Figs. 4-7.
@@ -30,7 +31,7 @@ PAPER_MODES_HZ = (1631.48, 1650.80, 1755.15, 1849.75)
 #: Steady stretch of the drive cycle's hold at rated power (fractions of its duration): the
 #: default CyclePhases hold runs from 0.2 to 0.45; its first 0.05 is left to settle.
 HOLD = (0.25, 0.45)
-#: Longest wait for the live node to say it is ready (s): a cold numba cache compiles ~45 s.
+#: Longest wait for the live node to say it is ready (s): a cold numba cache compiles ~60 s.
 READY_TIMEOUT_S = 600.0
 #: After the node is ready: time for DDS discovery before the first paced sample (s).
 DISCOVERY_S = 1.5
@@ -124,7 +125,7 @@ def _live_stretch(bag_dir, basis_path, config, out_dir, seconds, start_offset,
     reader.start()
     t0 = time.perf_counter()
     print('waiting for the node to be ready (a fresh checkout compiles its kernels first,'
-          ' ~45 s; make setup does that once)', flush=True)
+          f' ~{TYPICAL_COLD_S:.0f} s; make setup does that once)', flush=True)
     shown = 0
     while not ready.wait(0.2):
         for line in lines[shown:]:
