@@ -1546,13 +1546,14 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 regime = -1
             elif (regime == 1 and d0 < -gap_tol) or (regime == -1 and d0 > gap_tol - backlash):
                 regime = 0
+        pre = False
         if full_steps and nh == 0:
             # Full-step path: a step with no stiffness breakpoint inside, no STE and no node of
-            # a 'linear' participation crossed (most steps) in straight-line code: the mesh
-            # state at the nodes from the tabulated e^{A s}, the event scan, the modal update
-            # with the full-step weights. A gap that leaves its bounds at a node or may graze
-            # one between nodes leaves everything as it was for the general loop below, which
-            # locates the event (the same formulas: the two paths agree to rounding).
+            # a 'linear' participation crossed (most steps): its mesh part in straight-line
+            # code (the state at the nodes from the tabulated e^{A s}, the event scan), then
+            # the loop below runs only its modal part (pre: the full-step weights). A gap that
+            # leaves its bounds at a node or may graze one between nodes leaves the step to the
+            # loop, which locates the event (the same formulas: the two agree to rounding).
             tau_bp = 1e300
             if n_lev > 1 and fbar > 0.0:
                 nxt = bp[lev + 1] if lev + 1 < n_lev else 1.0
@@ -1595,27 +1596,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                             ok = False
                             break
                 if ok:
-                    if nm > 0:
-                        for j in range(nn):
-                            fd[j] = k * (xs[j] - dr) + c * vs[j] if regime != 0 else 0.0
-                        if regime == 0:
-                            # Separated: no modal force, the free decay only.
-                            for i in range(nm):
-                                ar = edr[i] * er[i] - edi[i] * ei[i]
-                                ai = edr[i] * ei[i] + edi[i] * er[i]
-                                er[i] = ar if abs(ar) >= TINY else 0.0
-                                ei[i] = ai if abs(ai) >= TINY else 0.0
-                        elif p_linear or ds0 + fbar * dt < p_phase[jj0 + 1] - p_phase[jj0]:
-                            _k_full_step_one(p_values[jj0], ds0, fbar, svals, fd[0], fd[1],
-                                             fd[2], fd[3], fd[4], p_linear, wr, wi, edr, edi,
-                                             er, ei)
-                        else:
-                            _k_full_step_nodes(p_values, p_phase, p_inv, jj0, ds0, phi0, fbar,
-                                               svals, fd[0], fd[1], fd[2], fd[3], fd[4], wr, wi,
-                                               edr, edi, er, ei)
-                    x = xs[nn - 1]
-                    v = vs[nn - 1]
-                    tau = dt
+                    pre = True
                     n_full[0] += 1
         while tau < dt:
             tau_bp = 1e300
@@ -1632,7 +1613,9 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
             h = tau_bp - tau if at_bp else dt - tau
             k = levels[lev]
             # e^{A s} parameters of the piece (one square root; every node and gap uses them).
-            ea_, eb2_, eb_ = _k_expm_params(k, c, m)
+            ea_ = eb2_ = eb_ = 0.0
+            if not pre:
+                ea_, eb2_, eb_ = _k_expm_params(k, c, m)
             ex = (ea_, eb2_, eb_, k / m)
             dr = -backlash if regime == -1 else 0.0
             pa = phi0 + fbar * tau
@@ -1642,7 +1625,7 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
             hv = 0.0
             px0 = 0.0
             pxs = 0.0
-            if regime != 0:
+            if regime != 0 and not pre:
                 px0, pxs = _k_ramp_particular(fa, g1, k, c, dr)
                 sx0 = px0
                 sv0 = pxs
@@ -1666,8 +1649,8 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
             fast = (tau == 0.0) and (not at_bp)
             new_regime = regime
             event = False
-            for attempt in range(2):
-                # Mesh states at the Lobatto nodes of the piece.
+            for attempt in range(0 if pre else 2):
+                # Mesh states at the Lobatto nodes of the piece (prepared: already there).
                 xs[0] = x
                 vs[0] = v
                 svals[0] = 0.0
@@ -1803,11 +1786,18 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
                 # piece stays inside it, or for 'linear': its line continued).
                 jj0, ds0 = _k_interval(p_phase, p_inv, n_p, pa)
                 one = p_linear or ds0 + fbar * h < p_phase[jj0 + 1] - p_phase[jj0]
-                if fast and not one:
+                if fast and regime == 0:
+                    # Separated: no modal force, the free decay only.
+                    for i in range(nm):
+                        ar = edr[i] * er[i] - edi[i] * ei[i]
+                        ai = edr[i] * ei[i] + edi[i] * er[i]
+                        er[i] = ar if abs(ar) >= TINY else 0.0
+                        ei[i] = ai if abs(ai) >= TINY else 0.0
+                elif fast and not one:
                     _k_full_step_nodes(p_values, p_phase, p_inv, jj0, ds0, pa, fbar, svals,
                                        fd[0], fd[1], fd[2], fd[3], fd[4], wr, wi, edr, edi,
                                        er, ei)
-                if fast and one:
+                elif fast:
                     _k_full_step_one(p_values[jj0], ds0, fbar, svals, fd[0], fd[1], fd[2], fd[3],
                                      fd[4], p_linear, wr, wi, edr, edi, er, ei)
                 for j in range(nn if not fast else 0):
