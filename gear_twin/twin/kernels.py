@@ -15,8 +15,8 @@ import numpy as np
 
 #: Cold-cache compile time of :func:`warm_up` on the project's 2-core machine (s), for the
 #: start-up message (bench/node.py measures it: ``cold_start_s``; :func:`compile_all` into an
-#: empty cache took 64.2 s on 2026-12-18 at load ~1, 56.8 s before the single-stiffness
-#: kernel's full-step path).
+#: empty cache took 60.1-74.8 s on 2026-12-18 at load ~1, 51.1-56.8 s before the
+#: single-stiffness kernel's full-step path).
 TYPICAL_COLD_S = 60.0
 
 
