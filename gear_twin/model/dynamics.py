@@ -45,11 +45,12 @@ recurrence for |lambda (h - s_k)| > 2), so steps and steep sections of P cost on
 node and no accuracy (measured against solve_ivp cut at the nodes: 1e-9).
 Everything runs in one numba kernel per block; there is no per-sample Python. A step with no
 stiffness breakpoint, STE or 'linear' participation node inside it (most steps) takes a
-full-step path in straight-line code: the mesh state at the nodes from the tabulated e^{A s}, the
-event scan, the modal update with the precomputed full-step weights; a gap that leaves its bounds
-at a node, or may graze one between nodes, sends the step to the general loop, which locates the
-event. The two give the same result to rounding (test_dynamics); with the full-step path the
-kernel takes ~0.8x the time with 20 modes (bench/dynamics.py, README).
+full-step path: its mesh part in straight-line code (the state at the nodes from the tabulated
+e^{A s}, the event scan), then only the general loop's modal section, with the precomputed
+full-step weights; a gap that leaves its bounds at a node, or may graze one between nodes,
+leaves the step to the general loop, which locates the event. The two give the same result to
+rounding (test_dynamics); with the path the kernel takes 0.89-0.96x the time with 20 modes,
+0.77-0.86x mesh only (bench/dynamics.py, README).
 
 Approximations (everything else is exact to rounding): a tabulated ('linear') stiffness curve is
 integrated as its adaptive staircase (StiffnessCurve.staircase: cell means, level within
@@ -1191,17 +1192,22 @@ def _k_expm_at(a, b2, b, km, s):
     else:
         cs = 1.0
         sn = s
-    ea = math.exp(a * s)
+    return _k_expm_combine(math.exp(a * s), cs, sn, a, km)
+
+
+@_inline
+def _k_expm_combine(ea, cs, sn, a, km):
+    """(e11, e12, e21, e22) of e^{A s} from e^{a s}, C(b s) and S(b s) / b."""
     return ea * (cs - a * sn), ea * sn, -ea * km * sn, ea * (cs + a * sn)
 
 
 @_inline
-def _k_expm_fill(en, j, ea, cs, sn, a, km):
-    """en[j] = e^{A s} from e^{a s}, C(b s) and S(b s) / b (as _k_expm_at)."""
-    en[j, 0] = ea * (cs - a * sn)
-    en[j, 1] = ea * sn
-    en[j, 2] = -ea * km * sn
-    en[j, 3] = ea * (cs + a * sn)
+def _k_expm_fill(en, j, e):
+    """en[j] = the four entries e of e^{A s}."""
+    en[j, 0] = e[0]
+    en[j, 1] = e[1]
+    en[j, 2] = e[2]
+    en[j, 3] = e[3]
 
 
 @_inline
@@ -1215,11 +1221,7 @@ def _k_expm_nodes(a, b2, b, km, h, en):
     """
     if b2 == 0.0:
         for j in range(1, NN):
-            e11, e12, e21, e22 = _k_expm_at(a, b2, b, km, LOBATTO[j] * h)
-            en[j, 0] = e11
-            en[j, 1] = e12
-            en[j, 2] = e21
-            en[j, 3] = e22
+            _k_expm_fill(en, j, _k_expm_at(a, b2, b, km, LOBATTO[j] * h))
         return
     s1 = 0.5 * h
     s2 = LOBATTO_HALF_GAP * h
@@ -1238,10 +1240,13 @@ def _k_expm_nodes(a, b2, b, km, h, en):
     x1 = math.exp(a * s1)
     x2 = math.exp(a * s2)
     ib = 1.0 / b
-    _k_expm_fill(en, 1, x1 / x2, c1 * c2 - sg * n1 * n2, (n1 * c2 - c1 * n2) * ib, a, km)
-    _k_expm_fill(en, 2, x1, c1, n1 * ib, a, km)
-    _k_expm_fill(en, 3, x1 * x2, c1 * c2 + sg * n1 * n2, (n1 * c2 + c1 * n2) * ib, a, km)
-    _k_expm_fill(en, 4, x1 * x1, c1 * c1 + sg * n1 * n1, 2.0 * n1 * c1 * ib, a, km)
+    _k_expm_fill(en, 1, _k_expm_combine(x1 / x2, c1 * c2 - sg * n1 * n2,
+                                        (n1 * c2 - c1 * n2) * ib, a, km))
+    _k_expm_fill(en, 2, _k_expm_combine(x1, c1, n1 * ib, a, km))
+    _k_expm_fill(en, 3, _k_expm_combine(x1 * x2, c1 * c2 + sg * n1 * n2,
+                                        (n1 * c2 + c1 * n2) * ib, a, km))
+    _k_expm_fill(en, 4, _k_expm_combine(x1 * x1, c1 * c1 + sg * n1 * n1, 2.0 * n1 * c1 * ib,
+                                        a, km))
 
 
 @_inline
@@ -1558,9 +1563,9 @@ def _kernel(dt, m, c, backlash, bp, levels, etab, ste_a, ste_psi, rb1inv, z1_2pi
             if n_lev > 1 and fbar > 0.0:
                 nxt = bp[lev + 1] if lev + 1 < n_lev else 1.0
                 tau_bp = (base + nxt - phi0) / fbar
-            jj0, ds0 = _k_interval(p_phase, p_inv, n_p, phi0)
             span_ok = True
             if p_linear and nm > 0:
+                jj0, ds0 = _k_interval(p_phase, p_inv, n_p, phi0)
                 span_ok = p_phase[jj0 + 1] - p_phase[jj0] - ds0 >= fbar * dt
             if tau_bp >= dt and span_ok:
                 k = levels[lev]
